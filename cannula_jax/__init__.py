@@ -1,0 +1,31 @@
+"""cannula_jax: equilibrium shapes of concentric-tube continuum robots in JAX.
+
+The model is Rucker & Webster's energy model ("Parsimonious evaluation of concentric-tube
+continuum robot equilibrium conformation", IEEE TBME 2009): bending and torsion
+everywhere, arbitrary precurvature, any number of tubes, staggered tube ends and base
+translations. Units are SI; tubes are listed innermost first.
+"""
+
+from ._integrator import (
+    AbstractIntegrator as AbstractIntegrator,
+    Adaptive as Adaptive,
+    FixedSteps as FixedSteps,
+)
+from ._precurvature import (
+    AbstractPrecurvature as AbstractPrecurvature,
+    AbstractSmoothPrecurvature as AbstractSmoothPrecurvature,
+    Arc as Arc,
+    Helix as Helix,
+    Piecewise as Piecewise,
+    Straight as Straight,
+)
+from ._robot import NestingWarning as NestingWarning, Robot as Robot
+from ._solution import (
+    RESULTS as RESULTS,
+    ConvergenceError as ConvergenceError,
+    Solution as Solution,
+)
+from ._solve import solve as solve
+from ._tube import Tube as Tube
+
+__version__ = "0.1.0"

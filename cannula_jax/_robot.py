@@ -1,0 +1,166 @@
+r"""A concentric-tube robot: its tubes, innermost first, and what is present where.
+
+Arc length $s$ is measured along the backbone from the constraint point $s = 0$ (where
+the tubes leave the actuation unit). Tube $i$, translated by $\beta_i \le 0$, occupies
+$s \in [\beta_i, \beta_i + L_i]$; the part behind $s = 0$ is held straight and only
+twists. Its own arc length is $\sigma = s - \beta_i$.
+"""
+
+import warnings
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from ._custom_types import Array, Bool, Float, TubeVector
+from ._precurvature import _concrete
+from ._tube import Tube
+
+
+class NestingWarning(UserWarning):
+    """Two tubes could not physically nest (an inner OD larger than the next ID)."""
+
+
+class Robot(eqx.Module):
+    r"""A set of concentric tubes, listed innermost first.
+
+    **Arguments:**
+
+    - `tubes`: a sequence of [`Tube`][]s, the innermost (longest-reaching) first.
+
+    The robot is the *design*; the actuation (rotations $\alpha$ and translations
+    $\beta$) is passed to [`solve`][]. Tubes that could not physically nest (an inner OD
+    larger than the next tube's ID) give a `NestingWarning`, not an error: the paper's own
+    examples idealise three identical tubes as concentric.
+    """
+
+    tubes: tuple[Tube, ...]
+
+    def __init__(self, tubes: Sequence[Tube]):
+        tubes = tuple(tubes)
+        if len(tubes) == 0:
+            raise ValueError("Robot: give at least one tube (innermost first).")
+        for k, tube in enumerate(tubes):
+            if not isinstance(tube, Tube):
+                raise TypeError(
+                    f"Robot: tube {k + 1} must be a cj.Tube; got {type(tube).__name__}."
+                )
+        self.tubes = tubes
+        for k in range(len(tubes) - 1):
+            od = _concrete(tubes[k].outer_diameter)
+            id_next = _concrete(tubes[k + 1].inner_diameter)
+            if od is not None and id_next is not None and od > id_next:
+                warnings.warn(
+                    f"Robot: tube {k + 1} (OD {float(od) * 1e3:.3g} mm) does not fit inside "
+                    f"tube {k + 2} (ID {float(id_next) * 1e3:.3g} mm); solving as if they "
+                    "were concentric.",
+                    NestingWarning,
+                    stacklevel=2,
+                )
+
+    @property
+    def num_tubes(self) -> int:
+        return len(self.tubes)
+
+    @property
+    def bending_stiffness(self) -> TubeVector:
+        """$E_i I_i$ of each tube, N m^2."""
+        return jnp.stack([t.bending_stiffness for t in self.tubes])
+
+    @property
+    def torsional_stiffness(self) -> TubeVector:
+        """$G_i J_i$ of each tube, N m^2."""
+        return jnp.stack([t.torsional_stiffness for t in self.tubes])
+
+    @property
+    def lengths(self) -> TubeVector:
+        """Total length $L_i$ of each tube, m."""
+        return jnp.stack([t.length for t in self.tubes])
+
+
+class Sections(eqx.Module):
+    r"""The backbone $[0, \ell]$ cut at every point where the integrand changes.
+
+    The cuts are $s = 0$, each tube's tip $\beta_i + L_i$ and each precurvature breakpoint
+    $\beta_i + b_{ik}$, clipped to $[0, \ell]$ with $\ell$ the innermost tube's tip and
+    sorted. They are exact functions of $\beta$ (no grid snapping), so the shape is
+    differentiable in the translations. Sections of zero length are harmless.
+    """
+
+    lower: Float[Array, " sections"]
+    upper: Float[Array, " sections"]
+    present: Bool[Array, " sections tubes"]
+
+
+def sections(robot: Robot, translation: TubeVector) -> Sections:
+    """Cut the backbone of `robot` at translation `translation` into sections."""
+    tips = translation + robot.lengths
+    end = tips[0]
+    cuts = [jnp.zeros((1,), dtype=tips.dtype), tips]
+    for i, tube in enumerate(robot.tubes):
+        cuts.append(translation[i] + tube.precurvature.breakpoints().astype(tips.dtype))
+    cuts = jnp.sort(jnp.clip(jnp.concatenate(cuts), 0.0, end))
+    lower, upper = cuts[:-1], cuts[1:]
+    middle = 0.5 * (lower + upper)
+    present = middle[:, None] < tips[None, :]
+    return Sections(lower=lower, upper=upper, present=present)
+
+
+def actuation_violations(robot: Robot, rotation, translation) -> list[str]:
+    """Messages for every constraint a concrete actuation breaks (empty if valid)."""
+    n = robot.num_tubes
+    alpha = np.asarray(rotation, dtype=float)
+    beta = np.asarray(translation, dtype=float)
+    lengths = np.asarray(robot.lengths, dtype=float)
+    messages = []
+    for name, value in (("rotation", alpha), ("translation", beta)):
+        if value.shape != (n,):
+            messages.append(
+                f"`{name}` must have shape ({n},), one entry per tube (innermost first); "
+                f"got shape {value.shape}."
+            )
+    if messages:
+        return messages
+    for name, value in (("rotation", alpha), ("translation", beta)):
+        bad = np.flatnonzero(~np.isfinite(value))
+        if bad.size:
+            messages.append(f"`{name}` of tube(s) {(bad + 1).tolist()} is not finite.")
+    if messages:
+        return messages
+    tips = beta + lengths
+    if beta[-1] > 0:
+        messages.append(
+            f"translation of tube {n} (outermost) is {beta[-1]:.6g} m; it must be <= 0 "
+            "(the base lies at or behind the constraint point s = 0)."
+        )
+    for i in range(n - 1):
+        if beta[i] > beta[i + 1]:
+            messages.append(
+                f"translation of tube {i + 1} ({beta[i]:.6g} m) must be <= that of tube "
+                f"{i + 2} ({beta[i + 1]:.6g} m): an inner tube's base lies behind the next "
+                "outer one's."
+            )
+        if tips[i] < tips[i + 1]:
+            messages.append(
+                f"tip of tube {i + 1} (s = {tips[i]:.6g} m) must be at or beyond the tip of "
+                f"tube {i + 2} (s = {tips[i + 1]:.6g} m): increase translation[{i}] or "
+                f"decrease translation[{i + 1}]."
+            )
+    if tips[-1] < 0:
+        messages.append(
+            f"tip of tube {n} (outermost) is at s = {tips[-1]:.6g} m, behind the constraint "
+            f"point: translation[{n - 1}] must be >= {-lengths[-1]:.6g} m."
+        )
+    return messages
+
+
+def actuation_is_valid(robot: Robot, rotation: TubeVector, translation: TubeVector):
+    """The same constraints as `actuation_violations`, as a traced boolean."""
+    tips = translation + robot.lengths
+    ok = jnp.all(jnp.isfinite(rotation)) & jnp.all(jnp.isfinite(translation))
+    ok = ok & (translation[-1] <= 0) & (tips[-1] >= 0)
+    if robot.num_tubes > 1:
+        ok = ok & jnp.all(translation[:-1] <= translation[1:])
+        ok = ok & jnp.all(tips[:-1] >= tips[1:])
+    return ok

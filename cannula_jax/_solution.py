@@ -1,0 +1,88 @@
+"""What a solve returns, and how it reports failure."""
+
+import equinox as eqx
+import optimistix as optx
+
+from ._custom_types import Array, Bool, BoolScalar, Float, IntScalar, Scalar, TubeVector
+
+
+class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
+    """Result codes of [`solve`][]: optimistix's, plus the ones that are ours."""
+
+    invalid_actuation = (
+        "The actuation breaks a constraint: translations must satisfy "
+        "beta_1 <= beta_2 <= ... <= 0, each tube's tip must be at or beyond the next outer "
+        "tube's tip, and the outermost tip at or beyond s = 0 (and all inputs finite). "
+        "Call cannula_jax.solve outside jit to get the constraint by name."
+    )
+    residual_too_large = (
+        "The shooting residual (tube-end torsional moments) of the returned shape is larger "
+        "than the tolerance: the root find stopped without converging."
+    )
+
+
+class ConvergenceError(RuntimeError):
+    """Raised by `solve(..., throw=True)` when no equilibrium was found."""
+
+
+class Solution(eqx.Module):
+    r"""An equilibrium conformation.
+
+    Arc length `s` runs from the constraint point $s = 0$ to the innermost tube's tip.
+    Rotations are $3\times3$ matrices whose columns are the body axes (the innermost
+    tube's material frame) in world coordinates. If the solve failed
+    (`converged == False`), every geometric field is NaN and `result` says why.
+
+    **Attributes:**
+
+    - `s`: `(k,)` arc lengths of the saved points, m (a section end appears twice when
+      two cut points coincide).
+    - `position`: `(k, 3)` backbone points $p(s)$, m.
+    - `rotation`: `(k, 3, 3)` backbone frames $R(s)$.
+    - `twist`: `(k, n)` absolute twist angles $\psi_i(s)$ of each tube's material frame,
+      rad ($\psi_i' = u_{iz}$). Beyond tube $i$'s tip the value is held at the tip's.
+    - `torque`: `(k, n)` torsional moments $m_i(s) = G_iJ_i(u_{iz} - \tau_i)$, N m.
+    - `present`: `(k, n)` whether tube $i$ is present at `s`.
+    - `tip_position`: `(3,)`, m. `tip_rotation`: `(3, 3)`.
+    - `base_torque`: `(n,)` $G_iJ_i(u_{iz}(0) - \tau_i(0))$, the torsional moment in
+      each tube's straight transmission, N m (what the actuator applies).
+    - `base_twist_rate`: `(n,)` $u_{iz}(0) - \tau_i(0)$, 1/m: the shooting unknowns.
+      Pass a `Solution` (or these) as `initial_guess` to warm-start another solve.
+    - `energy`: total elastic energy, J (bending and torsion for $s \ge 0$, torsion of
+      the transmissions; the constant bending energy of curved parts held straight
+      behind $s = 0$ is not included).
+    - `residual`: `(n,)` the tube-end conditions $u_{iz}(\ell_i) - \tau_i(\ell_i)$, 1/m.
+    - `converged`: bool. `result`: a [`RESULTS`][] code. `num_steps`: Newton iterations.
+    """
+
+    s: Float[Array, " points"]
+    position: Float[Array, "points 3"]
+    rotation: Float[Array, "points 3 3"]
+    twist: Float[Array, "points tubes"]
+    torque: Float[Array, "points tubes"]
+    present: Bool[Array, "points tubes"]
+    base_torque: TubeVector
+    base_twist_rate: TubeVector
+    energy: Scalar
+    residual: TubeVector
+    converged: BoolScalar
+    result: RESULTS
+    num_steps: IntScalar
+
+    @property
+    def tip_position(self) -> Float[Array, "*batch 3"]:
+        return self.position[..., -1, :]
+
+    @property
+    def tip_rotation(self) -> Float[Array, "*batch 3 3"]:
+        return self.rotation[..., -1, :, :]
+
+    @property
+    def base_twist(self) -> Float[Array, "*batch tubes"]:
+        r"""$\psi_i(0)$, the twist angle of each tube at the constraint point, rad."""
+        return self.twist[..., 0, :]
+
+    @property
+    def message(self) -> str:
+        """The result as text (for an unbatched solution)."""
+        return RESULTS[self.result]

@@ -1,0 +1,181 @@
+"""The public entry point: `solve`."""
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from ._custom_types import ArrayLike
+from ._integrator import AbstractIntegrator, FixedSteps, integrate
+from ._precurvature import _concrete
+from ._robot import Robot, actuation_is_valid, actuation_violations
+from ._shooting import base_twist, find_root, rigid_guess, stacked_sections
+from ._solution import RESULTS, ConvergenceError, Solution
+from ._vector_field import FullState, full_field, rotation_z
+
+
+def _default_tolerance(dtype) -> float:
+    # Residuals are twist rates in 1/m (typically 1-100). In float32 the integration
+    # itself is only good to ~1e-6 relative, so asking for more never terminates.
+    return 1e-10 if jnp.finfo(dtype).bits >= 64 else 1e-4
+
+
+@eqx.filter_jit
+def _solve(
+    robot: Robot,
+    rotation,
+    translation,
+    guess,
+    integrator: AbstractIntegrator,
+    rtol: float,
+    atol: float,
+    max_steps: int,
+) -> Solution:
+    dtype = jnp.result_type(float)
+    rotation = jnp.asarray(rotation, dtype)
+    translation = jnp.asarray(translation, dtype)
+    valid = actuation_is_valid(robot, rotation, translation)
+    # An invalid actuation still runs (with a harmless stand-in) so that a batch keeps
+    # its shape; the element is flagged below and its outputs are NaN.
+    safe_translation = jnp.where(valid, translation, jnp.zeros_like(translation))
+    safe_rotation = jnp.where(valid, rotation, jnp.zeros_like(rotation))
+    secs = stacked_sections(robot, safe_translation)
+    if guess is None:
+        guess = rigid_guess(robot, safe_rotation, safe_translation, integrator, secs)
+    guess = jnp.asarray(guess, dtype)
+    root = find_root(
+        robot, safe_rotation, safe_translation, guess, integrator, secs, rtol, atol, max_steps
+    )
+    zeta = root.value
+
+    GJ = robot.torsional_stiffness
+    psi0 = base_twist(robot, safe_rotation, safe_translation, zeta)
+    y0 = FullState(
+        twist=psi0,
+        torque=GJ * zeta,
+        position=jnp.zeros(3, dtype),
+        rotation=rotation_z(psi0[0]),
+        energy=jnp.zeros((), dtype),
+    )
+    y1, ys = integrate(
+        integrator,
+        full_field,
+        y0,
+        secs,
+        lambda section: (robot, safe_translation, section),
+        save=True,
+    )
+    points = integrator.points_per_section
+    fractions = jnp.arange(1, points + 1, dtype=dtype) / points
+    s = (secs.lower[:, None] + fractions[None, :] * (secs.upper - secs.lower)[:, None]).reshape(-1)
+    s = jnp.concatenate([jnp.zeros((1,), dtype), s])
+    stack = lambda first, rest: jnp.concatenate([first[None], rest])  # noqa: E731
+    tips = safe_translation + robot.lengths
+
+    residual = y1.torque / GJ
+    transmission = jnp.sum(0.5 * GJ * zeta**2 * (-safe_translation))
+    finite = jnp.all(jnp.isfinite(residual)) & jnp.all(jnp.isfinite(y1.position))
+    small = jnp.max(jnp.abs(residual)) <= 100 * (atol + rtol * jnp.max(jnp.abs(zeta)))
+    result = RESULTS.promote(root.result)
+    ok = result == RESULTS.successful
+    result = RESULTS.where(ok & ~(finite & small), RESULTS.residual_too_large, result)
+    result = RESULTS.where(valid, result, RESULTS.invalid_actuation)
+    converged = result == RESULTS.successful
+    nan_unless = lambda x: jnp.where(converged, x, jnp.nan)  # noqa: E731
+
+    return Solution(
+        s=jnp.where(valid, s, jnp.nan),
+        position=nan_unless(stack(y0.position, ys.position)),
+        rotation=nan_unless(stack(y0.rotation, ys.rotation)),
+        twist=nan_unless(stack(y0.twist, ys.twist)),
+        torque=nan_unless(stack(y0.torque, ys.torque)),
+        present=s[:, None] <= tips[None, :],
+        base_torque=nan_unless(GJ * zeta),
+        base_twist_rate=nan_unless(zeta),
+        energy=nan_unless(y1.energy + transmission),
+        residual=jnp.where(valid, residual, jnp.nan),
+        converged=converged,
+        result=result,
+        num_steps=root.stats["num_steps"],
+    )
+
+
+def solve(
+    robot: Robot,
+    rotation: ArrayLike,
+    translation: ArrayLike | None = None,
+    *,
+    initial_guess: Solution | ArrayLike | None = None,
+    integrator: AbstractIntegrator = FixedSteps(),
+    rtol: float | None = None,
+    atol: float | None = None,
+    max_steps: int = 40,
+    throw: bool = True,
+) -> Solution:
+    r"""Solve for the equilibrium conformation of `robot` at one actuation.
+
+    **Arguments:**
+
+    - `robot`: the [`Robot`][].
+    - `rotation`: `(n,)` base rotations $\alpha_i$, rad, innermost first.
+    - `translation`: `(n,)` translations $\beta_i \le 0$, m: tube $i$'s base lies
+      $-\beta_i$ behind the constraint point. Default: all zero.
+    - `initial_guess`: a previous [`Solution`][] or `(n,)` base twist rates
+      $u_{iz}(0) - \tau_i(0)$ to start Newton from. Default: the torsionally rigid
+      first-order guess.
+    - `integrator`: [`FixedSteps`][] (default) or [`Adaptive`][].
+    - `rtol`, `atol`: Newton tolerances on the base twist rates (1/m); default 1e-10 in
+      float64 and 1e-4 in float32.
+    - `max_steps`: Newton iteration cap.
+    - `throw`: raise [`ConvergenceError`][] if no equilibrium is found (and `ValueError`
+      for an invalid actuation given outside `jit`). Use `throw=False` under `vmap` and
+      read `converged` and `result` per element.
+
+    **Returns:** a [`Solution`][].
+
+    Works under `jax.jit`, `jax.vmap` (over the actuation and over robots of the same
+    structure) and `jax.grad`/`jax.jacfwd`/`jax.jacrev` (derivatives of the root by
+    implicit differentiation).
+    """
+    if not isinstance(robot, Robot):
+        raise TypeError(f"solve: `robot` must be a cj.Robot; got {type(robot).__name__}.")
+    n = robot.num_tubes
+    if translation is None:
+        translation = jnp.zeros((n,))
+    for name, value in (("rotation", rotation), ("translation", translation)):
+        if jnp.shape(value) != (n,):
+            raise ValueError(
+                f"solve: `{name}` must have shape ({n},), one entry per tube (innermost "
+                f"first); got shape {jnp.shape(value)}."
+            )
+    concrete = [_concrete(rotation), _concrete(translation), _concrete(robot.lengths)]
+    if all(c is not None for c in concrete):
+        problems = actuation_violations(robot, concrete[0], concrete[1])
+        if problems:
+            raise ValueError("solve: invalid actuation: " + " ".join(problems))
+    if isinstance(initial_guess, Solution):
+        initial_guess = initial_guess.base_twist_rate
+    if initial_guess is not None and jnp.shape(initial_guess) != (n,):
+        raise ValueError(
+            f"solve: `initial_guess` must be a Solution or have shape ({n},); got shape "
+            f"{jnp.shape(initial_guess)}."
+        )
+    dtype = jnp.result_type(float)
+    rtol = _default_tolerance(dtype) if rtol is None else float(rtol)
+    atol = _default_tolerance(dtype) if atol is None else float(atol)
+    solution = _solve(
+        robot, rotation, translation, initial_guess, integrator, rtol, atol, int(max_steps)
+    )
+    if throw:
+        result = _concrete(solution.result._value)
+        if result is None:
+            # Traced (under the user's jit or vmap): raise at run time instead.
+            solution = solution.result.error_if(solution, ~solution.converged)
+        elif not np.all(result == RESULTS.successful._value):
+            message = RESULTS[solution.result] if np.ndim(result) == 0 else "see `result`"
+            raise ConvergenceError(
+                f"solve: no equilibrium found: {message} Residual "
+                f"{np.asarray(solution.residual)} 1/m after {np.asarray(solution.num_steps)} "
+                "Newton steps. Try another `initial_guess` (e.g. the solution at a nearby "
+                "actuation), a larger `max_steps`, or throw=False to inspect the result."
+            )
+    return solution
