@@ -27,5 +27,6 @@ from ._solution import (
 )
 from ._solve import solve as solve
 from ._tube import Tube as Tube
+from . import examples as examples
 
 __version__ = "0.1.0"

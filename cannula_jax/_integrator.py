@@ -199,4 +199,3 @@ def integrate(
     if save:
         ys = jtu.tree_map(lambda v: v.reshape((-1,) + v.shape[2:]), ys)
     return y1, ys
-

@@ -259,9 +259,7 @@ class Piecewise(_AbstractPiecewiseConstant):
             raise ValueError("Piecewise: give at least one section (use Straight() for none).")
         concrete = _concrete(starts)
         if concrete is not None and np.any(np.diff(concrete) < 0):
-            raise ValueError(
-                f"Piecewise: `starts` must be increasing; got {concrete.tolist()}."
-            )
+            raise ValueError(f"Piecewise: `starts` must be increasing; got {concrete.tolist()}.")
         self.starts = starts
         self.curvatures = curvatures
         self.torsions = torsions

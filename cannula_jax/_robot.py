@@ -97,9 +97,15 @@ def sections(robot: Robot, translation: TubeVector) -> Sections:
     """Cut the backbone of `robot` at translation `translation` into sections."""
     tips = translation + robot.lengths
     end = tips[0]
+    # A breakpoint known (while tracing) to lie at a tube's base is behind s = 0 and cannot
+    # cut a section: dropping it saves a section of integration.
     cuts = [jnp.zeros((1,), dtype=tips.dtype), tips]
     for i, tube in enumerate(robot.tubes):
-        cuts.append(translation[i] + tube.precurvature.breakpoints().astype(tips.dtype))
+        breakpoints = tube.precurvature.breakpoints().astype(tips.dtype)
+        known = _concrete(breakpoints)
+        if known is not None:
+            breakpoints = breakpoints[np.flatnonzero(known > 0)]
+        cuts.append(translation[i] + breakpoints)
     cuts = jnp.sort(jnp.clip(jnp.concatenate(cuts), 0.0, end))
     lower, upper = cuts[:-1], cuts[1:]
     middle = 0.5 * (lower + upper)

@@ -73,7 +73,8 @@ def _make_args(robot, translation):
 def residual(zeta, args) -> TubeVector:
     robot, rotation, translation, integrator, secs = args
     GJ = robot.torsional_stiffness
-    y0 = ShootingState(twist=base_twist(robot, rotation, translation, zeta), torque=GJ * zeta)
+    psi0 = base_twist(robot, rotation, translation, zeta)
+    y0 = ShootingState(cos=jnp.cos(psi0), sin=jnp.sin(psi0), torque=GJ * zeta)
     y1, _ = integrate(
         integrator, shooting_field, y0, secs, _make_args(robot, translation), save=False
     )
@@ -82,7 +83,8 @@ def residual(zeta, args) -> TubeVector:
 
 def rigid_guess(robot, rotation, translation, integrator, secs) -> TubeVector:
     zero = jnp.zeros_like(rotation)
-    y0 = ShootingState(twist=base_twist(robot, rotation, translation, zero), torque=zero)
+    psi0 = base_twist(robot, rotation, translation, zero)
+    y0 = ShootingState(cos=jnp.cos(psi0), sin=jnp.sin(psi0), torque=zero)
     field = functools.partial(shooting_field, rigid=True)
     y1, _ = integrate(integrator, field, y0, secs, _make_args(robot, translation), save=False)
     return -y1.torque / robot.torsional_stiffness

@@ -51,6 +51,8 @@ def _solve(
     psi0 = base_twist(robot, safe_rotation, safe_translation, zeta)
     y0 = FullState(
         twist=psi0,
+        cos=jnp.cos(psi0),
+        sin=jnp.sin(psi0),
         torque=GJ * zeta,
         position=jnp.zeros(3, dtype),
         rotation=rotation_z(psi0[0]),

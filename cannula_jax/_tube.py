@@ -77,8 +77,12 @@ class Tube(eqx.Module):
         self.outer_diameter = _field(outer_diameter, "outer_diameter")
         self.inner_diameter = _field(inner_diameter, "inner_diameter")
         self.youngs_modulus = _field(youngs_modulus, "youngs_modulus")
-        self.poisson_ratio = None if poisson_ratio is None else _field(poisson_ratio, "poisson_ratio")
-        self.shear_modulus_ = None if shear_modulus is None else _field(shear_modulus, "shear_modulus")
+        self.poisson_ratio = (
+            None if poisson_ratio is None else _field(poisson_ratio, "poisson_ratio")
+        )
+        self.shear_modulus_ = (
+            None if shear_modulus is None else _field(shear_modulus, "shear_modulus")
+        )
         self.length = _field(length, "length")
         self.precurvature = precurvature
         self._validate()

@@ -38,16 +38,24 @@ from ._robot import Robot
 
 
 class ShootingState(eqx.Module):
-    """The part of the state that the boundary value problem needs."""
+    r"""The part of the state that the boundary value problem needs.
 
-    twist: TubeVector  # psi_i, rad
+    Each tube's twist enters the field only through $\cos\psi_i$ and $\sin\psi_i$, so
+    these are integrated directly ($(\cos\psi)' = -\sin\psi\,\psi'$, ...): the field then
+    has no transcendental functions, which makes it several times cheaper.
+    """
+
+    cos: TubeVector
+    sin: TubeVector
     torque: TubeVector  # m_i = GJ_i (u_iz - tau_i), N m
 
 
 class FullState(eqx.Module):
-    """The shooting state plus the backbone pose and the stored energy."""
+    """The shooting state plus the twist angles, the backbone pose and the energy."""
 
-    twist: TubeVector
+    twist: TubeVector  # psi_i, rad
+    cos: TubeVector
+    sin: TubeVector
     torque: TubeVector
     position: Float[Array, " 3"]
     rotation: Float[Array, "3 3"]
@@ -81,7 +89,7 @@ def section_data(robot: Robot, translation, lower, upper, present) -> SectionDat
 
 
 def precurvature_at(robot: Robot, translation, s, section: SectionData):
-    """$(\\kappa_i, \\tau_i)$ of every tube at backbone arc length `s` on `section`."""
+    r"""$(\kappa_i, \tau_i)$ of every tube at backbone arc length `s` on `section`."""
     if all(t.precurvature.is_piecewise_constant for t in robot.tubes):
         return section.kappa, section.tau
     kappas, taus = [], []
@@ -98,10 +106,9 @@ def precurvature_at(robot: Robot, translation, s, section: SectionData):
     return jnp.stack(kappas), jnp.stack(taus)
 
 
-def _bending(EI, kappa, present, twist):
+def _bending(EI, kappa, present, cos, sin):
     """Bending curvature of every tube in its own frame, $(u_{ix}, u_{iy})$."""
     weight = present * EI * kappa
-    cos, sin = jnp.cos(twist), jnp.sin(twist)
     total = jnp.sum(present * EI)
     # A zero-length section past the innermost tip has no tube at all.
     total = jnp.where(total > 0, total, jnp.ones_like(total))
@@ -113,38 +120,38 @@ def _bending(EI, kappa, present, twist):
 
 
 def shooting_field(s, y: ShootingState, args, *, rigid: bool = False) -> ShootingState:
-    """$(\\psi', m')$. With `rigid=True` the tubes are torsionally rigid ($G J \\to \\infty$),
-    which gives the first-order initial guess."""
+    r"""$((\cos\psi)', (\sin\psi)', m')$. With `rigid=True` the tubes are torsionally
+    rigid ($GJ \to \infty$), which gives the first-order initial guess."""
     robot, translation, section = args
     EI, GJ = robot.bending_stiffness, robot.torsional_stiffness
     kappa, tau = precurvature_at(robot, translation, s, section)
-    _, uy = _bending(EI, kappa, section.present, y.twist)
-    dtorque = -section.present * EI * kappa * uy
-    rate = tau if rigid else tau + y.torque / GJ
-    return ShootingState(twist=section.present * rate, torque=dtorque)
+    _, uy = _bending(EI, kappa, section.present, y.cos, y.sin)
+    rate = section.present * (tau if rigid else tau + y.torque / GJ)
+    return ShootingState(
+        cos=-y.sin * rate, sin=y.cos * rate, torque=-section.present * EI * kappa * uy
+    )
 
 
 def full_field(s, y: FullState, args) -> FullState:
-    """The shooting field plus backbone kinematics and energy density."""
+    """The shooting field plus twist angles, backbone kinematics and energy density."""
     robot, translation, section = args
     EI, GJ = robot.bending_stiffness, robot.torsional_stiffness
     kappa, tau = precurvature_at(robot, translation, s, section)
     present = section.present
-    ux, uy = _bending(EI, kappa, present, y.twist)
+    ux, uy = _bending(EI, kappa, present, y.cos, y.sin)
     rate = tau + y.torque / GJ
-    dtwist = present * rate
-    dtorque = -present * EI * kappa * uy
     u1 = jnp.stack([ux[0], uy[0], rate[0]])
-    drotation = y.rotation @ hat(u1)
-    dposition = y.rotation[:, 2]
     denergy = jnp.sum(
         present * (0.5 * EI * ((ux - kappa) ** 2 + uy**2) + 0.5 * y.torque**2 / GJ)
     )
+    rate = present * rate
     return FullState(
-        twist=dtwist,
-        torque=dtorque,
-        position=dposition,
-        rotation=drotation,
+        twist=rate,
+        cos=-y.sin * rate,
+        sin=y.cos * rate,
+        torque=-present * EI * kappa * uy,
+        position=y.rotation[:, 2],
+        rotation=y.rotation @ hat(u1),
         energy=denergy,
     )
 

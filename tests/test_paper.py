@@ -1,0 +1,58 @@
+"""The figures of Rucker & Webster (2009), Sec. IV."""
+
+import jax.numpy as jnp
+import numpy as np
+from helpers import assert_close, idealised_robot, tube
+
+import cannula_jax as cj
+
+
+def test_fig2_evenly_spaced_tubes_are_straight(paper_robot):
+    # Fig. 2: 0, 120, -120 deg cancel: the trivial solution theta_i(s) = theta_i(0).
+    sol = cj.solve(paper_robot, cj.examples.PAPER_FIG2_ROTATION)
+    assert bool(sol.converged)
+    assert_close("base_torque", sol.base_torque, np.zeros(3), atol=1e-10)
+    assert_close("position[:, :2]", sol.position[:, :2], 0.0, atol=1e-12)
+    assert_close("tip_position", sol.tip_position, [0.0, 0.0, 0.1], atol=1e-12)
+
+
+def test_fig3_torques_and_tip(paper_robot):
+    sol = cj.solve(paper_robot, cj.examples.PAPER_FIG3_ROTATION)
+    # Torques printed by the paper are -0.36, -0.16, 0.52 N m; the four-digit values
+    # and the tip come from the issue's independent computation.
+    assert_close("base_torque", sol.base_torque, [-0.3589, -0.1598, 0.5187], atol=6e-5)
+    assert_close("base_torque (paper)", sol.base_torque, [-0.36, -0.16, 0.52], atol=5e-3)
+    assert_close(
+        "tip_position", sol.tip_position * 1e3, [31.897, -41.713, 76.601], atol=1e-3
+    )
+
+
+def test_fig4_twist_starts_at_base_angles_and_relaxes(paper_robot):
+    rotation = cj.examples.PAPER_FIG3_ROTATION
+    sol = cj.solve(paper_robot, rotation)
+    # No transmission: psi_i(0) is the base angle.
+    assert_close("twist[0]", sol.twist[0], rotation, atol=1e-14)
+    # Circular tubes: psi_i' = m_i / GJ_i, and the free ends carry no torsional moment,
+    # so the slope is zero at the tip.
+    GJ = paper_robot.torsional_stiffness
+    slope_tip = sol.torque[-1] / GJ
+    assert_close("twist slope at tip", slope_tip, 0.0, atol=1e-9)
+    slope_base = sol.base_torque / GJ
+    assert np.all(np.abs(np.asarray(slope_base)) > 1.0)  # they do twist (1/m)
+    # They relax towards each other: the spread of the angles shrinks along s.
+    spread = np.ptp(np.asarray(sol.twist), axis=1)
+    assert spread[-1] < spread[0]
+
+
+def test_fig5_mirrored_helices_stay_in_the_xz_plane():
+    # Two helices mirrored about the x-z plane: curvature k, torsion +t and -t, rotations
+    # a and pi - a. The mirror symmetry forces a planar shape and opposite torques.
+    k, t, a = 10.0, 5.0, 0.3
+    robot = idealised_robot(
+        [tube(precurvature=cj.Helix(k, t)), tube(precurvature=cj.Helix(k, -t))]
+    )
+    sol = cj.solve(robot, jnp.array([a, np.pi - a]))
+    assert bool(sol.converged)
+    assert np.max(np.abs(np.asarray(sol.position[:, 1]))) < 1e-12
+    assert_close("base_torque sum", jnp.sum(sol.base_torque), 0.0, atol=1e-12)
+    assert abs(float(sol.base_torque[0])) > 1e-3

@@ -1,0 +1,51 @@
+"""Reference equilibria from an independent NumPy/SciPy implementation."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import reference_cases, reference_robot
+
+import cannula_jax as cj
+
+CASES = [c for c in reference_cases() if not any(c["inputs"]["tip_force_N"])]
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c["name"] for c in CASES])
+def test_reference_case(case):
+    robot = reference_robot(case)
+    inputs = case["inputs"]
+    sol = cj.solve(robot, jnp.asarray(inputs["alpha_rad"]), jnp.asarray(inputs["beta_m"]))
+    assert bool(sol.converged)
+    tip = np.asarray(sol.tip_position)
+    torque = np.asarray(sol.base_torque)
+    errors = [
+        (
+            np.max(np.abs(tip - np.asarray(ref["tip_position_m"]))),
+            np.max(np.abs(torque - np.asarray(ref["base_torques_Nm"]))),
+            ref,
+        )
+        for ref in case["solutions"]
+    ]
+    tip_error, torque_error, ref = min(errors, key=lambda e: e[0])
+    assert tip_error < 1e-6, f"tip {tip} is {tip_error:.3g} m from every listed equilibrium"
+    assert torque_error < 1e-5
+    # the other outputs of the matched equilibrium
+    np.testing.assert_allclose(sol.tip_rotation, ref["tip_rotation_matrix"], atol=1e-5)
+    np.testing.assert_allclose(sol.energy, ref["elastic_energy_J"], rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(sol.base_twist, ref["psi_at_s0_rad"], atol=1e-5)
+
+
+def test_published_cpp_test_robot(test_robot):
+    # A published C++ implementation's 3-tube test robot at alpha = 0.
+    sol = cj.solve(test_robot, jnp.zeros(3), cj.examples.TEST_ROBOT_TRANSLATION)
+    np.testing.assert_allclose(sol.tip_position * 1e3, [0.0, -55.709, 103.004], atol=1e-3)
+
+
+def test_default_accuracy_against_tight_reference(test_robot):
+    # The README's promise: the default integrator is within 1 micrometre of a tight
+    # adaptive reference on 100-250 mm robots.
+    rotation = jnp.array([0.9, -2.2, 1.4])
+    translation = jnp.array([-0.15, -0.12, -0.07])
+    default = cj.solve(test_robot, rotation, translation)
+    tight = cj.solve(test_robot, rotation, translation, integrator=cj.Adaptive())
+    assert float(jnp.max(jnp.abs(default.tip_position - tight.tip_position))) < 1e-6
