@@ -1,0 +1,148 @@
+"""jit, vmap, grad, warm starts, precurvature kinds."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import assert_close, tube
+
+import cannula_jax as cj
+
+
+@pytest.fixture(scope="module")
+def batch_solve(test_robot):
+    return jax.jit(jax.vmap(lambda a, b: cj.solve(test_robot, a, b, throw=False)))
+
+
+def test_vmap_matches_a_python_loop(test_robot, batch_solve):
+    key = jax.random.PRNGKey(0)
+    rotations = jax.random.uniform(key, (4, 3), minval=-np.pi, maxval=np.pi)
+    translations = jnp.tile(jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION), (4, 1))
+    translations = translations.at[1].set(jnp.array([-0.14, -0.11, -0.06]))
+    batch = batch_solve(rotations, translations)
+    for k in range(4):
+        one = cj.solve(test_robot, rotations[k], translations[k], throw=False)
+        assert bool(one.converged) == bool(batch.converged[k])
+        assert_close("tip_position", batch.tip_position[k], one.tip_position, atol=1e-12)
+        assert_close("base_torque", batch.base_torque[k], one.base_torque, atol=1e-12)
+
+
+def test_one_invalid_element_does_not_spoil_the_batch(test_robot, batch_solve):
+    rotations = jnp.array([[0.1, 0.2, 0.3], [0.1, 0.2, 0.3], [1.0, -1.0, 0.5]])
+    good = jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION)
+    bad = jnp.array([-0.05, -0.10, -0.08])  # tube 1's base in front of tube 2's
+    batch = batch_solve(rotations, jnp.stack([good, bad, good]))
+    assert list(np.asarray(batch.converged)) == [True, False, True]
+    assert int(batch.result._value[1]) == int(cj.RESULTS.invalid_actuation._value)
+    assert np.all(np.isnan(np.asarray(batch.tip_position[1])))
+    for k in (0, 2):
+        one = cj.solve(test_robot, rotations[k], good)
+        assert_close("tip_position", batch.tip_position[k], one.tip_position, atol=1e-12)
+
+
+def test_invalid_actuation_inside_jit_is_flagged(test_robot):
+    f = jax.jit(lambda b: cj.solve(test_robot, jnp.zeros(3), b, throw=False))
+    sol = f(jnp.array([-0.12, -0.10, 0.01]))
+    assert not bool(sol.converged)
+    assert sol.result == cj.RESULTS.invalid_actuation
+
+
+def test_vmap_over_robots_of_the_same_structure():
+    make = lambda k: cj.Robot(
+        [
+            tube(od=1.0e-3, id_=0.8e-3, length=0.2, precurvature=cj.Arc(k, start=0.1)),
+            tube(od=1.4e-3, id_=1.2e-3, length=0.15, precurvature=cj.Arc(5.0, start=0.1)),
+        ]
+    )
+    robots = [make(10.0), make(18.0)]
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *robots)
+    rotation, translation = jnp.array([0.0, 2.0]), jnp.array([-0.06, -0.03])
+    batch = jax.vmap(lambda r: cj.solve(r, rotation, translation, throw=False))(stacked)
+    for k, robot in enumerate(robots):
+        one = cj.solve(robot, rotation, translation)
+        assert_close("tip_position", batch.tip_position[k], one.tip_position, atol=1e-12)
+
+
+def test_warm_start_from_a_previous_solution(test_robot):
+    rotation = jnp.array([0.4, -1.3, 2.0])
+    translation = jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION)
+    first = cj.solve(test_robot, rotation, translation)
+    again = cj.solve(test_robot, rotation + 1e-3, translation, initial_guess=first)
+    cold = cj.solve(test_robot, rotation + 1e-3, translation)
+    assert int(again.num_steps) <= int(cold.num_steps)
+    assert int(again.num_steps) <= 3
+    assert_close("tip_position", again.tip_position, cold.tip_position, atol=1e-10)
+
+
+def _tip_x(robot, curvature, length):
+    robot = eqx.tree_at(lambda r: r.tubes[0].precurvature.curvatures, robot, curvature[None])
+    robot = eqx.tree_at(lambda r: r.tubes[0].length, robot, length)
+    rotation = jnp.array([0.4, -1.3, 2.0])
+    sol = cj.solve(robot, rotation, jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION))
+    return sol.tip_position[0]
+
+
+def test_gradient_with_respect_to_design_matches_finite_differences(test_robot):
+    k0, l0 = jnp.asarray(25.0), jnp.asarray(0.25)
+    grad_k, grad_l = jax.grad(_tip_x, argnums=(1, 2))(test_robot, k0, l0)
+    hk, hl = 1e-4, 1e-6
+    fd_k = (_tip_x(test_robot, k0 + hk, l0) - _tip_x(test_robot, k0 - hk, l0)) / (2 * hk)
+    fd_l = (_tip_x(test_robot, k0, l0 + hl) - _tip_x(test_robot, k0, l0 - hl)) / (2 * hl)
+    np.testing.assert_allclose(grad_k, fd_k, rtol=1e-5)
+    np.testing.assert_allclose(grad_l, fd_l, rtol=1e-5)
+    assert abs(float(grad_k)) > 0 and abs(float(grad_l)) > 0
+
+
+def _planar_tip(theta, length):
+    """Tip of a planar curve bending towards -y with tangent angle theta(sigma)."""
+    quad = pytest.importorskip("scipy.integrate").quad
+    y = -quad(lambda s: np.sin(theta(s)), 0.0, length, limit=200)[0]
+    z = quad(lambda s: np.cos(theta(s)), 0.0, length, limit=200)[0]
+    return np.array([0.0, y, z])
+
+
+class Clothoid(cj.AbstractSmoothPrecurvature):
+    rate: jax.Array
+    jumps: jax.Array = eqx.field(default_factory=lambda: jnp.zeros(0))
+
+    def __call__(self, sigma):
+        return self.rate * sigma, jnp.zeros_like(sigma)
+
+
+def test_user_defined_smooth_precurvature():
+    robot = cj.Robot([tube(length=0.12, precurvature=Clothoid(rate=jnp.asarray(150.0)))])
+    sol = cj.solve(robot, jnp.array([0.0]))
+    expected = _planar_tip(lambda s: 75.0 * s**2, 0.12)
+    assert_close("tip_position", sol.tip_position, expected, atol=1e-7)
+
+
+def test_piecewise_precurvature():
+    starts, kappas = [0.02, 0.06, 0.09], [10.0, 0.0, -20.0]
+    robot = cj.Robot([tube(length=0.12, precurvature=cj.Piecewise(starts, kappas))])
+    sol = cj.solve(robot, jnp.array([0.0]))
+
+    ends = starts[1:] + [np.inf]
+
+    def theta(s):
+        return sum(k * max(min(s, e) - a, 0.0) for a, e, k in zip(starts, ends, kappas))
+
+    assert_close("tip_position", sol.tip_position, _planar_tip(theta, 0.12), atol=1e-7)
+
+
+def test_helix_before_the_constraint_point_adds_its_built_in_twist():
+    # A helical part held straight behind s = 0 still turns the material frame by the
+    # integral of its torsion: psi(0) = alpha + tau * (held helical length).
+    robot = cj.Robot([tube(length=0.2, precurvature=cj.Helix(8.0, 6.0, start=0.05))])
+    sol = cj.solve(robot, jnp.array([0.3]), jnp.array([-0.08]))
+    assert_close("base_twist", sol.base_twist, [0.3 + 6.0 * 0.03], atol=1e-12)
+    assert_close("base_torque", sol.base_torque, [0.0], atol=1e-12)
+
+
+def test_float32_gives_the_same_shape_roughly():
+    with jax.enable_x64(False):
+        robot = cj.examples.paper_robot()
+        sol = cj.solve(robot, jnp.asarray(cj.examples.PAPER_FIG3_ROTATION, jnp.float32))
+        assert sol.tip_position.dtype == jnp.float32
+        tip = np.asarray(sol.tip_position)
+    np.testing.assert_allclose(tip * 1e3, [31.897, -41.713, 76.601], atol=1e-2)
