@@ -75,12 +75,15 @@ class FixedSteps(AbstractIntegrator):
 
     - `solver`: any explicit diffrax Runge--Kutta solver (`diffrax.AbstractERK`); only its
       Butcher tableau is used. Default `diffrax.Tsit5()` (order 5).
-    - `steps`: steps per section (static). The default, 6, keeps the tip within
-      1 micrometre of the tight reference on 100--250 mm robots (see the README).
+    - `steps`: steps per section (static), or `None` (default) to choose from the robot
+      when it is solved: $\max(6, \lceil 2.5\,\Theta \rceil)$ with $\Theta$ the largest
+      total precurvature angle $\int|\kappa_i|\,d\sigma$ of any tube (12 when the robot is
+      traced, e.g. under `vmap` over robots). This keeps the tip within 1 micrometre of the
+      tight reference on 100--250 mm robots (see the README).
     """
 
     solver: diffrax.AbstractERK = diffrax.Tsit5()
-    steps: int = eqx.field(static=True, default=6)
+    steps: int | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         if not isinstance(self.solver, diffrax.AbstractERK):
@@ -88,12 +91,20 @@ class FixedSteps(AbstractIntegrator):
                 "FixedSteps: `solver` must be an explicit diffrax Runge-Kutta solver such as "
                 f"diffrax.Tsit5(); got {type(self.solver).__name__}."
             )
-        if int(self.steps) < 1:
+        if self.steps is not None and int(self.steps) < 1:
             raise ValueError(f"FixedSteps: `steps` must be >= 1; got {self.steps}.")
 
     @property
     def points_per_section(self) -> int:
+        if self.steps is None:
+            raise ValueError("FixedSteps(steps=None) must be resolved for a robot first.")
         return self.steps
+
+    def for_robot(self, robot) -> "FixedSteps":
+        """This integrator with `steps` chosen for `robot` if it was left as `None`."""
+        if self.steps is not None:
+            return self
+        return FixedSteps(solver=self.solver, steps=default_steps(robot))
 
     def integrate_section(self, field, y0, args, lower, upper, save):
         tableau = self.solver.tableau
@@ -174,6 +185,26 @@ class Adaptive(AbstractIntegrator):
             y1 = jtu.tree_map(lambda v: v[-1], ys)
             return y1, ys
         return jtu.tree_map(lambda v: v[-1], solution.ys), None
+
+
+def default_steps(robot) -> int:
+    """Steps per section for `robot`: 2.5 per radian of its most curved tube, at least 6."""
+    angles = []
+    for tube in robot.tubes:
+        prec = tube.precurvature
+        try:
+            length = float(tube.length)
+            if prec.is_piecewise_constant:
+                starts = np.asarray(prec.starts, dtype=float)
+                ends = np.append(starts[1:], length)
+                angles.append(float(np.sum(np.abs(np.asarray(prec.curvatures)) * (ends - starts))))
+            else:
+                sigma = np.linspace(0.0, length, 65)
+                kappa = np.abs(np.asarray(jax.vmap(lambda x: prec(x)[0])(jnp.asarray(sigma))))
+                angles.append(float(np.trapezoid(kappa, sigma)))
+        except (TypeError, jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+            return 12
+    return int(min(64, max(6, np.ceil(2.5 * max(angles)))))
 
 
 def integrate(

@@ -161,6 +161,8 @@ def solve(
             f"solve: `initial_guess` must be a Solution or have shape ({n},); got shape "
             f"{jnp.shape(initial_guess)}."
         )
+    if isinstance(integrator, FixedSteps):
+        integrator = integrator.for_robot(robot)
     dtype = jnp.result_type(float)
     rtol = _default_tolerance(dtype) if rtol is None else float(rtol)
     atol = _default_tolerance(dtype) if atol is None else float(atol)

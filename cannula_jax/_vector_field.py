@@ -31,6 +31,7 @@ A tube that has ended is absent: its stiffness drops out and its $\psi_i, m_i$ f
 """
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 
 from ._custom_types import Array, Float, Scalar, TubeVector
@@ -108,6 +109,12 @@ def precurvature_at(robot: Robot, translation, s, section: SectionData):
 
 def _bending(EI, kappa, present, cos, sin):
     """Bending curvature of every tube in its own frame, $(u_{ix}, u_{iy})$."""
+    # The exact solution keeps cos^2 + sin^2 = 1; a Runge-Kutta step does only to its
+    # order, and far from the root (huge twist rates) the amplitude can run away. Using
+    # the normalised pair changes nothing on the exact solution and keeps every Newton
+    # iterate finite.
+    norm = jax.lax.rsqrt(cos**2 + sin**2)
+    cos, sin = cos * norm, sin * norm
     weight = present * EI * kappa
     total = jnp.sum(present * EI)
     # A zero-length section past the innermost tip has no tube at all.

@@ -58,9 +58,13 @@ def test_vmap_over_robots_of_the_same_structure():
     robots = [make(10.0), make(18.0)]
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *robots)
     rotation, translation = jnp.array([0.0, 2.0]), jnp.array([-0.06, -0.03])
-    batch = jax.vmap(lambda r: cj.solve(r, rotation, translation, throw=False))(stacked)
+    # Traced robots cannot choose their step count, so fix it for the comparison.
+    integrator = cj.FixedSteps(steps=8)
+    batch = jax.vmap(
+        lambda r: cj.solve(r, rotation, translation, integrator=integrator, throw=False)
+    )(stacked)
     for k, robot in enumerate(robots):
-        one = cj.solve(robot, rotation, translation)
+        one = cj.solve(robot, rotation, translation, integrator=integrator)
         assert_close("tip_position", batch.tip_position[k], one.tip_position, atol=1e-12)
 
 
