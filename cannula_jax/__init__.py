@@ -6,6 +6,7 @@ everywhere, arbitrary precurvature, any number of tubes, staggered tube ends and
 translations. Units are SI; tubes are listed innermost first.
 """
 
+from . import examples as examples
 from ._integrator import (
     AbstractIntegrator as AbstractIntegrator,
     Adaptive as Adaptive,
@@ -27,6 +28,5 @@ from ._solution import (
 )
 from ._solve import solve as solve
 from ._tube import Tube as Tube
-from . import examples as examples
 
 __version__ = "0.1.0"

@@ -202,7 +202,11 @@ def default_steps(robot) -> int:
                 sigma = np.linspace(0.0, length, 65)
                 kappa = np.abs(np.asarray(jax.vmap(lambda x: prec(x)[0])(jnp.asarray(sigma))))
                 angles.append(float(np.trapezoid(kappa, sigma)))
-        except (TypeError, jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+        except (
+            TypeError,
+            jax.errors.ConcretizationTypeError,
+            jax.errors.TracerArrayConversionError,
+        ):
             return 12
     return int(min(64, max(6, np.ceil(2.5 * max(angles)))))
 

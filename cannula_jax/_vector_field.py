@@ -148,9 +148,7 @@ def full_field(s, y: FullState, args) -> FullState:
     ux, uy = _bending(EI, kappa, present, y.cos, y.sin)
     rate = tau + y.torque / GJ
     u1 = jnp.stack([ux[0], uy[0], rate[0]])
-    denergy = jnp.sum(
-        present * (0.5 * EI * ((ux - kappa) ** 2 + uy**2) + 0.5 * y.torque**2 / GJ)
-    )
+    denergy = jnp.sum(present * (0.5 * EI * ((ux - kappa) ** 2 + uy**2) + 0.5 * y.torque**2 / GJ))
     rate = present * rate
     return FullState(
         twist=rate,

@@ -102,9 +102,7 @@ def _paper_eq5_torques(EI, GJ, kappa, length, theta0):
         theta = np.concatenate([theta_rel, np.zeros((1,) + theta_rel.shape[1:])])
         out = []
         for i in range(n - 1):
-            acc = sum(
-                EI[k] * kappa[k] * np.sin(theta[i] - theta[k]) for k in range(n) if k != i
-            )
+            acc = sum(EI[k] * kappa[k] * np.sin(theta[i] - theta[k]) for k in range(n) if k != i)
             out.append(EI[i] * kappa[i] * acc / np.sum(EI))
         return np.array(out)
 

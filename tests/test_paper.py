@@ -22,9 +22,7 @@ def test_fig3_torques_and_tip(paper_robot):
     # and the tip come from the independent computation.
     assert_close("base_torque", sol.base_torque, [-0.3589, -0.1598, 0.5187], atol=6e-5)
     assert_close("base_torque (paper)", sol.base_torque, [-0.36, -0.16, 0.52], atol=5e-3)
-    assert_close(
-        "tip_position", sol.tip_position * 1e3, [31.897, -41.713, 76.601], atol=1e-3
-    )
+    assert_close("tip_position", sol.tip_position * 1e3, [31.897, -41.713, 76.601], atol=1e-3)
 
 
 def test_fig4_twist_starts_at_base_angles_and_relaxes(paper_robot):
@@ -48,9 +46,7 @@ def test_fig5_mirrored_helices_stay_in_the_xz_plane():
     # Two helices mirrored about the x-z plane: curvature k, torsion +t and -t, rotations
     # a and pi - a. The mirror symmetry forces a planar shape and opposite torques.
     k, t, a = 10.0, 5.0, 0.3
-    robot = idealised_robot(
-        [tube(precurvature=cj.Helix(k, t)), tube(precurvature=cj.Helix(k, -t))]
-    )
+    robot = idealised_robot([tube(precurvature=cj.Helix(k, t)), tube(precurvature=cj.Helix(k, -t))])
     sol = cj.solve(robot, jnp.array([a, np.pi - a]))
     assert bool(sol.converged)
     assert np.max(np.abs(np.asarray(sol.position[:, 1]))) < 1e-12
