@@ -56,7 +56,7 @@ class Robot(eqx.Module):
                     f"tube {k + 2} (ID {float(id_next) * 1e3:.3g} mm); solving as if they "
                     "were concentric.",
                     NestingWarning,
-                    stacklevel=2,
+                    stacklevel=4,  # past equinox's __init__ wrappers, to the user's line
                 )
 
     @property
