@@ -150,3 +150,23 @@ def test_float32_gives_the_same_shape_roughly():
         assert sol.tip_position.dtype == jnp.float32
         tip = np.asarray(sol.tip_position)
     np.testing.assert_allclose(tip * 1e3, [31.897, -41.713, 76.601], atol=1e-2)
+
+
+def test_derivatives_in_rotation_and_translation_match_finite_differences(test_robot):
+    # The cut points move with beta, so the tip is differentiable in the translations;
+    # forward and reverse mode agree (implicit differentiation of the Newton root).
+    rotation = jnp.array([0.4, -1.3, 2.0])
+    translation = jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION)
+    tip = lambda a, b: cj.solve(test_robot, a, b).tip_position
+    Ja_fwd, Jb_fwd = jax.jacfwd(tip, argnums=(0, 1))(rotation, translation)
+    Ja_rev = jax.jacrev(tip)(rotation, translation)
+    np.testing.assert_allclose(Ja_rev, Ja_fwd, atol=1e-12)
+    h = 1e-6
+    for J, x, which in ((Ja_fwd, rotation, 0), (Jb_fwd, translation, 1)):
+        for i in range(3):
+            plus = [rotation, translation]
+            minus = [rotation, translation]
+            plus[which] = x.at[i].add(h)
+            minus[which] = x.at[i].add(-h)
+            fd = (tip(*plus) - tip(*minus)) / (2 * h)
+            np.testing.assert_allclose(J[:, i], fd, rtol=1e-6, atol=1e-9)
