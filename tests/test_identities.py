@@ -138,3 +138,11 @@ def test_torques_match_scipy_on_the_papers_equation_5():
     expected = _paper_eq5_torques(EI, GJ, kappas, 0.1, rotation[:2] - rotation[2])
     sol = cj.solve(robot, jnp.asarray(rotation))
     assert_close("base_torque", sol.base_torque, expected, atol=1e-8, rtol=1e-6)
+
+
+def test_defaults_stay_within_a_micrometre_on_a_long_strongly_curved_tube():
+    # 250 mm bent through 6.25 rad: the step count grows with the bending angle.
+    kappa, length = 25.0, 0.25
+    robot = cj.Robot([tube(od=1e-3, id_=0.8e-3, length=length, precurvature=cj.Arc(kappa))])
+    sol = cj.solve(robot, jnp.array([0.0]))
+    assert_close("tip_position", sol.tip_position, arc_tip(kappa, length, 0.0), atol=1e-6)
