@@ -25,8 +25,13 @@ from ._solution import (
     RESULTS as RESULTS,
     ConvergenceError as ConvergenceError,
     Solution as Solution,
+    UnstableEquilibriumWarning as UnstableEquilibriumWarning,
 )
 from ._solve import solve as solve
+from ._stability import (
+    two_tube_snap_free as two_tube_snap_free,
+    two_tube_stability_parameter as two_tube_stability_parameter,
+)
 from ._tube import Tube as Tube
 
 __version__ = "0.1.0"

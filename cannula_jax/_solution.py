@@ -25,6 +25,10 @@ class ConvergenceError(RuntimeError):
     """Raised by `solve(..., throw=True)` when no equilibrium was found."""
 
 
+class UnstableEquilibriumWarning(UserWarning):
+    """`solve` returned an equilibrium that is not a local minimum of the energy."""
+
+
 class Solution(eqx.Module):
     r"""An equilibrium conformation.
 
@@ -53,6 +57,10 @@ class Solution(eqx.Module):
       behind $s = 0$ is not included).
     - `residual`: `(n,)` the tube-end conditions $u_{iz}(\ell_i) - \tau_i(\ell_i)$, 1/m.
     - `converged`: bool. `result`: a [`RESULTS`][] code. `num_steps`: Newton iterations.
+    - `stable`: bool, whether the equilibrium is a strict local minimum of the energy
+      (the conjugate-point test of `_stability`; False if not converged).
+    - `stability_margin`: $\min_\ell \det\partial r(\ell)/\partial\zeta$, positive iff
+      stable, 1 for a straight robot, 0 where equilibria fold; differentiable.
     """
 
     s: Float[Array, " points"]
@@ -68,6 +76,8 @@ class Solution(eqx.Module):
     converged: BoolScalar
     result: RESULTS
     num_steps: IntScalar
+    stable: BoolScalar
+    stability_margin: Scalar
 
     @property
     def tip_position(self) -> Float[Array, "*batch 3"]:

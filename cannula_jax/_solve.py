@@ -1,6 +1,9 @@
 """The public entry point: `solve`."""
 
+import warnings
+
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -9,7 +12,8 @@ from ._integrator import AbstractIntegrator, FixedSteps, integrate
 from ._precurvature import _concrete
 from ._robot import Robot, actuation_is_valid, actuation_violations
 from ._shooting import base_twist, find_root, rigid_guess, stacked_sections
-from ._solution import RESULTS, ConvergenceError, Solution
+from ._solution import RESULTS, ConvergenceError, Solution, UnstableEquilibriumWarning
+from ._stability import focal_determinant, stability_margin
 from ._vector_field import FullState, full_field, rotation_z
 
 
@@ -17,6 +21,72 @@ def _default_tolerance(dtype) -> float:
     # Residuals are twist rates in 1/m (typically 1-100). In float32 the integration
     # itself is only good to ~1e-6 relative, so asking for more never terminates.
     return 1e-10 if jnp.finfo(dtype).bits >= 64 else 1e-4
+
+
+def retry_shifts(num_tubes: int, dtype) -> np.ndarray:
+    """The base-rotation shifts tried, in order, when the first equilibrium is unstable:
+    each outer tube alone by +-pi/2, +-pi/4, +-3 pi/4."""
+    rows = []
+    for angle in (np.pi / 2, np.pi / 4, 3 * np.pi / 4):
+        for j in range(1, num_tubes):
+            for sign in (1.0, -1.0):
+                row = np.zeros(num_tubes)
+                row[j] = sign * angle
+                rows.append(row)
+    return np.asarray(rows, dtype=dtype).reshape(-1, num_tubes)
+
+
+def _attempt(robot, rotation, translation, guess, integrator, secs, rtol, atol, max_steps):
+    """One Newton solve and its stability, with no derivatives (used to choose a branch)."""
+    robot, rotation, translation, guess = jax.lax.stop_gradient(
+        (robot, rotation, translation, guess)
+    )
+    root = find_root(robot, rotation, translation, guess, integrator, secs, rtol, atol, max_steps)
+    det = focal_determinant(robot, rotation, translation, root.value, integrator, secs)
+    ok = (RESULTS.promote(root.result) == RESULTS.successful) & jnp.all(jnp.isfinite(root.value))
+    return root.value, ok, stability_margin(det)
+
+
+def _choose_branch(robot, rotation, translation, guess, integrator, secs, rtol, atol, max_steps):
+    """Base twist rates of a stable equilibrium if the starts find one.
+
+    The first start is `guess`; if Newton from it fails or lands on an unstable
+    equilibrium, the starts of `retry_shifts` are tried in order and the first stable
+    equilibrium is taken (failing that, the first converged one).
+    """
+    shifts = jnp.concatenate(
+        [jnp.zeros((1, robot.num_tubes), guess.dtype), retry_shifts(robot.num_tubes, guess.dtype)]
+    )
+    fixed = jax.lax.stop_gradient(robot)
+
+    def start(k):
+        # Computed only when the loop gets that far: the retries cost nothing when the
+        # first equilibrium is stable.
+        shifted = rigid_guess(fixed, rotation + shifts[k], translation, integrator, secs)
+        return jnp.where(k == 0, guess, shifted)
+
+    # One loop for the first start and the retries, so that Newton is traced (and
+    # compiled) once.
+    def cond(carry):
+        k, _, ok, margin = carry
+        return ~(ok & (margin > 0)) & (k < shifts.shape[0])
+
+    def body(carry):
+        k, zeta, ok, margin = carry
+        z, ok_k, margin_k = _attempt(
+            robot, rotation, translation, start(k), integrator, secs, rtol, atol, max_steps
+        )
+        take = ok_k & ((margin_k > 0) | ~ok)
+        return (
+            k + 1,
+            jnp.where(take, z, zeta),
+            ok | ok_k,
+            jnp.where(take, margin_k, margin),
+        )
+
+    init = (0, guess, jnp.zeros((), bool), jnp.full((), -jnp.inf, guess.dtype))
+    _, zeta, _, _ = jax.lax.while_loop(cond, body, init)
+    return zeta
 
 
 @eqx.filter_jit
@@ -29,6 +99,7 @@ def _solve(
     rtol: float,
     atol: float,
     max_steps: int,
+    branch: str,
 ) -> Solution:
     dtype = jnp.result_type(float)
     rotation = jnp.asarray(rotation, dtype)
@@ -42,10 +113,27 @@ def _solve(
     if guess is None:
         guess = rigid_guess(robot, safe_rotation, safe_translation, integrator, secs)
     guess = jnp.asarray(guess, dtype)
+    if branch == "stable":
+        # Choose the branch without derivatives, then converge once more from it with the
+        # implicit adjoint (one Newton step when already at the root), so that derivatives
+        # are those of the chosen equilibrium.
+        guess = _choose_branch(
+            robot,
+            safe_rotation,
+            safe_translation,
+            guess,
+            integrator,
+            secs,
+            rtol,
+            atol,
+            max_steps,
+        )
     root = find_root(
         robot, safe_rotation, safe_translation, guess, integrator, secs, rtol, atol, max_steps
     )
     zeta = root.value
+    det = focal_determinant(robot, safe_rotation, safe_translation, zeta, integrator, secs)
+    margin = stability_margin(det)
 
     GJ = robot.torsional_stiffness
     psi0 = base_twist(robot, safe_rotation, safe_translation, zeta)
@@ -98,6 +186,8 @@ def _solve(
         converged=converged,
         result=result,
         num_steps=root.stats["num_steps"],
+        stable=converged & (margin > 0),
+        stability_margin=nan_unless(margin),
     )
 
 
@@ -112,6 +202,7 @@ def solve(
     atol: float | None = None,
     max_steps: int = 40,
     throw: bool = True,
+    branch: str = "stable",
 ) -> Solution:
     r"""Solve for the equilibrium conformation of `robot` at one actuation.
 
@@ -131,6 +222,15 @@ def solve(
     - `throw`: raise [`ConvergenceError`][] if no equilibrium is found (and `ValueError`
       for an invalid actuation given outside `jit`). Use `throw=False` under `vmap` and
       read `converged` and `result` per element.
+    - `branch`: which equilibrium to return when there are several (past the snapping
+      threshold). `"stable"` (default): Newton from `initial_guess`; if that fails or
+      the equilibrium is unstable (`Solution.stable`), Newton again from the rigid guesses
+      at base rotations with one outer tube shifted by $\pm\pi/2, \pm\pi/4, \pm3\pi/4$,
+      in that order, keeping the first stable equilibrium found. `"nearest"`: only the
+      Newton solve from `initial_guess` (what continuation along a path wants, and the
+      cheapest under `vmap`, where the retries of one element make the whole batch wait).
+      An unstable result is reported by `stable == False` and, outside `jit`, an
+      [`UnstableEquilibriumWarning`][]. [`equilibria`][] finds them all.
 
     **Returns:** a [`Solution`][].
 
@@ -161,13 +261,15 @@ def solve(
             f"solve: `initial_guess` must be a Solution or have shape ({n},); got shape "
             f"{jnp.shape(initial_guess)}."
         )
+    if branch not in ("stable", "nearest"):
+        raise ValueError(f"solve: `branch` must be 'stable' or 'nearest'; got {branch!r}.")
     if isinstance(integrator, FixedSteps):
         integrator = integrator.for_robot(robot)
     dtype = jnp.result_type(float)
     rtol = _default_tolerance(dtype) if rtol is None else float(rtol)
     atol = _default_tolerance(dtype) if atol is None else float(atol)
     solution = _solve(
-        robot, rotation, translation, initial_guess, integrator, rtol, atol, int(max_steps)
+        robot, rotation, translation, initial_guess, integrator, rtol, atol, int(max_steps), branch
     )
     if throw:
         result = _concrete(solution.result._value)
@@ -182,4 +284,18 @@ def solve(
                 "Newton steps. Try another `initial_guess` (e.g. the solution at a nearby "
                 "actuation), a larger `max_steps`, or throw=False to inspect the result."
             )
+    stable = _concrete(solution.stable)
+    if stable is not None and np.ndim(stable) == 0 and bool(solution.converged) and not stable:
+        warnings.warn(
+            "solve: the equilibrium returned is unstable (stability_margin "
+            f"{float(solution.stability_margin):.3g} <= 0): a real robot would snap away from "
+            "it. "
+            + (
+                "No stable one was found from the default starts; try cj.equilibria."
+                if branch == "stable"
+                else "Use branch='stable' or cj.equilibria to find a stable one."
+            ),
+            UnstableEquilibriumWarning,
+            stacklevel=2,
+        )
     return solution
