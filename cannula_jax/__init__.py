@@ -7,6 +7,7 @@ translations. Units are SI; tubes are listed innermost first.
 """
 
 from . import examples as examples
+from ._equilibria import equilibria as equilibria
 from ._integrator import (
     AbstractIntegrator as AbstractIntegrator,
     Adaptive as Adaptive,
@@ -32,6 +33,7 @@ from ._stability import (
     two_tube_snap_free as two_tube_snap_free,
     two_tube_stability_parameter as two_tube_stability_parameter,
 )
+from ._sweep import Sweep as Sweep, sweep as sweep
 from ._tube import Tube as Tube
 
 __version__ = "0.1.0"

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._custom_types import ArrayLike
+from ._custom_types import ArrayLike, IntScalar
 from ._integrator import AbstractIntegrator, FixedSteps, integrate
 from ._precurvature import _concrete
 from ._robot import Robot, actuation_is_valid, actuation_violations
@@ -52,7 +52,8 @@ def _choose_branch(robot, rotation, translation, guess, integrator, secs, rtol, 
 
     The first start is `guess`; if Newton from it fails or lands on an unstable
     equilibrium, the starts of `retry_shifts` are tried in order and the first stable
-    equilibrium is taken (failing that, the first converged one).
+    equilibrium is taken (failing that, the first converged one). Returns the twist rates
+    and the index of the start they came from (0: `guess`).
     """
     shifts = jnp.concatenate(
         [jnp.zeros((1, robot.num_tubes), guess.dtype), retry_shifts(robot.num_tubes, guess.dtype)]
@@ -68,11 +69,11 @@ def _choose_branch(robot, rotation, translation, guess, integrator, secs, rtol, 
     # One loop for the first start and the retries, so that Newton is traced (and
     # compiled) once.
     def cond(carry):
-        k, _, ok, margin = carry
+        k, _, ok, margin, _ = carry
         return ~(ok & (margin > 0)) & (k < shifts.shape[0])
 
     def body(carry):
-        k, zeta, ok, margin = carry
+        k, zeta, ok, margin, taken = carry
         z, ok_k, margin_k = _attempt(
             robot, rotation, translation, start(k), integrator, secs, rtol, atol, max_steps
         )
@@ -82,15 +83,15 @@ def _choose_branch(robot, rotation, translation, guess, integrator, secs, rtol, 
             jnp.where(take, z, zeta),
             ok | ok_k,
             jnp.where(take, margin_k, margin),
+            jnp.where(take, k, taken),
         )
 
-    init = (0, guess, jnp.zeros((), bool), jnp.full((), -jnp.inf, guess.dtype))
-    _, zeta, _, _ = jax.lax.while_loop(cond, body, init)
-    return zeta
+    init = (0, guess, jnp.zeros((), bool), jnp.full((), -jnp.inf, guess.dtype), 0)
+    _, zeta, _, _, taken = jax.lax.while_loop(cond, body, init)
+    return zeta, taken
 
 
-@eqx.filter_jit
-def _solve(
+def _solve_core(
     robot: Robot,
     rotation,
     translation,
@@ -100,7 +101,9 @@ def _solve(
     atol: float,
     max_steps: int,
     branch: str,
-) -> Solution:
+) -> tuple[Solution, IntScalar]:
+    """The solve, and the index of the start whose equilibrium was returned (0: the
+    initial guess; see `_choose_branch`)."""
     dtype = jnp.result_type(float)
     rotation = jnp.asarray(rotation, dtype)
     translation = jnp.asarray(translation, dtype)
@@ -113,11 +116,12 @@ def _solve(
     if guess is None:
         guess = rigid_guess(robot, safe_rotation, safe_translation, integrator, secs)
     guess = jnp.asarray(guess, dtype)
+    taken = jnp.zeros((), int)
     if branch == "stable":
         # Choose the branch without derivatives, then converge once more from it with the
         # implicit adjoint (one Newton step when already at the root), so that derivatives
         # are those of the chosen equilibrium.
-        guess = _choose_branch(
+        guess, taken = _choose_branch(
             robot,
             safe_rotation,
             safe_translation,
@@ -172,7 +176,7 @@ def _solve(
     converged = result == RESULTS.successful
     nan_unless = lambda x: jnp.where(converged, x, jnp.nan)  # noqa: E731
 
-    return Solution(
+    solution = Solution(
         s=jnp.where(valid, s, jnp.nan),
         position=nan_unless(stack(y0.position, ys.position)),
         rotation=nan_unless(stack(y0.rotation, ys.rotation)),
@@ -189,6 +193,33 @@ def _solve(
         stable=converged & (margin > 0),
         stability_margin=nan_unless(margin),
     )
+    return solution, taken
+
+
+@eqx.filter_jit
+def _solve(*args) -> Solution:
+    return _solve_core(*args)[0]
+
+
+def check_actuation(caller: str, robot, rotation, translation):
+    """Validate an actuation at the API boundary (shapes always; constraints if concrete)."""
+    if not isinstance(robot, Robot):
+        raise TypeError(f"{caller}: `robot` must be a cj.Robot; got {type(robot).__name__}.")
+    n = robot.num_tubes
+    if translation is None:
+        translation = jnp.zeros((n,))
+    for name, value in (("rotation", rotation), ("translation", translation)):
+        if jnp.shape(value) != (n,):
+            raise ValueError(
+                f"{caller}: `{name}` must have shape ({n},), one entry per tube (innermost "
+                f"first); got shape {jnp.shape(value)}."
+            )
+    concrete = [_concrete(rotation), _concrete(translation), _concrete(robot.lengths)]
+    if all(c is not None for c in concrete):
+        problems = actuation_violations(robot, concrete[0], concrete[1])
+        if problems:
+            raise ValueError(f"{caller}: invalid actuation: " + " ".join(problems))
+    return rotation, translation
 
 
 def solve(
@@ -238,22 +269,8 @@ def solve(
     structure) and `jax.grad`/`jax.jacfwd`/`jax.jacrev` (derivatives of the root by
     implicit differentiation).
     """
-    if not isinstance(robot, Robot):
-        raise TypeError(f"solve: `robot` must be a cj.Robot; got {type(robot).__name__}.")
+    rotation, translation = check_actuation("solve", robot, rotation, translation)
     n = robot.num_tubes
-    if translation is None:
-        translation = jnp.zeros((n,))
-    for name, value in (("rotation", rotation), ("translation", translation)):
-        if jnp.shape(value) != (n,):
-            raise ValueError(
-                f"solve: `{name}` must have shape ({n},), one entry per tube (innermost "
-                f"first); got shape {jnp.shape(value)}."
-            )
-    concrete = [_concrete(rotation), _concrete(translation), _concrete(robot.lengths)]
-    if all(c is not None for c in concrete):
-        problems = actuation_violations(robot, concrete[0], concrete[1])
-        if problems:
-            raise ValueError("solve: invalid actuation: " + " ".join(problems))
     if isinstance(initial_guess, Solution):
         initial_guess = initial_guess.base_twist_rate
     if initial_guess is not None and jnp.shape(initial_guess) != (n,):
