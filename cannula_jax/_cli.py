@@ -1,0 +1,564 @@
+"""The `cannula` command: solve, plot and sample robots described in TOML files.
+
+`cannula --help` lists the commands; each has its own `--help`. The command runs JAX in
+float64 (it sets `jax_enable_x64` before building anything; the library itself never does).
+User errors (a bad robot file, an actuation that breaks a constraint, a malformed option)
+end with a one-paragraph message and exit status 1, never a traceback; a solve that finds no
+equilibrium exits with status 2.
+"""
+
+import contextlib
+import dataclasses
+import json
+import math
+import pathlib
+import warnings
+
+import click
+import numpy as np
+
+DEMO_PICTURE = "cannula_demo.png"
+
+
+# --------------------------------------------------------------------------------------
+# Small helpers
+
+
+def _enable_x64() -> None:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+
+
+def _use_agg() -> None:
+    # The CLI only writes files; never open a window (and work without a display).
+    import matplotlib
+
+    matplotlib.use("Agg")
+
+
+def _parse_floats(ctx, param, value):
+    """`--x 1,2,3` (commas and/or spaces) to a tuple of floats."""
+    if value is None:
+        return None
+    parts = [p for p in value.replace(",", " ").split() if p]
+    try:
+        numbers = tuple(float(p) for p in parts)
+    except ValueError:
+        raise click.BadParameter(
+            f"expected comma-separated numbers such as 0,90,-45; got {value!r}."
+        ) from None
+    if not numbers or not all(math.isfinite(x) for x in numbers):
+        raise click.BadParameter(f"expected finite numbers; got {value!r}.")
+    return numbers
+
+
+def _per_tube(values, n: int, option: str, names) -> np.ndarray:
+    if len(values) != n:
+        raise click.BadParameter(
+            f"expected {n} values, one per tube, innermost first ({', '.join(names)}); "
+            f"got {len(values)}.",
+            param_hint=option,
+        )
+    return np.asarray(values, dtype=float)
+
+
+def _load(path):
+    from ._robot_file import RobotFileError, load_robot
+
+    try:
+        return load_robot(path)
+    except RobotFileError as error:
+        raise click.ClickException(str(error)) from None
+    except OSError as error:
+        raise click.ClickException(f"{path}: cannot read the robot file: {error}.") from None
+
+
+def _actuation(robot_file, rotation_deg, translation_mm):
+    n = robot_file.robot.num_tubes
+    names = robot_file.tube_names
+    rotation = robot_file.rotation
+    translation = robot_file.translation
+    if rotation_deg is not None:
+        rotation = np.deg2rad(_per_tube(rotation_deg, n, "--rotation-deg", names))
+    if translation_mm is not None:
+        translation = 1e-3 * _per_tube(translation_mm, n, "--translation-mm", names)
+    from ._robot import actuation_violations
+
+    problems = actuation_violations(robot_file.robot, rotation, translation)
+    if problems:
+        raise click.ClickException(
+            f"invalid actuation (translation_mm = {(1e3 * translation).tolist()}): "
+            + " ".join(problems)
+        )
+    return rotation, translation
+
+
+@contextlib.contextmanager
+def _user_errors(what: str):
+    """Turn the library's input errors into a clean CLI message."""
+    try:
+        yield
+    except ValueError as error:
+        raise click.ClickException(f"{what}: {error}") from None
+
+
+@contextlib.contextmanager
+def _quiet_stability_warning():
+    # The CLI reports stability itself (`stable` in the table and the JSON).
+    from . import _solution
+
+    category = getattr(_solution, "UnstableEquilibriumWarning", None)
+    with warnings.catch_warnings():
+        if category is not None:
+            warnings.simplefilter("ignore", category)
+        yield
+
+
+def _jsonable(value):
+    """NumPy/JAX values to JSON: lists, floats, and null for NaN (not valid JSON)."""
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, str | bool | int) or value is None:
+        return value
+    array = np.asarray(value)
+    if array.dtype == bool:
+        return array.tolist()
+    if np.issubdtype(array.dtype, np.integer):
+        return array.tolist()
+    if array.ndim == 0:
+        x = float(array)
+        return x if math.isfinite(x) else None
+    return [_jsonable(v) for v in array]
+
+
+def _stability(solution) -> dict:
+    """`stable` and `stability_margin` where the Solution has them (the stability issue)."""
+    out = {}
+    for key in ("stable", "stability_margin"):
+        if hasattr(solution, key):
+            value = np.asarray(getattr(solution, key))
+            out[key] = bool(value) if key == "stable" else float(value)
+    return out
+
+
+def _solution_record(robot_file, rotation, translation, solution, backbone: bool) -> dict:
+    record = {
+        "robot": robot_file.name,
+        "file": None if robot_file.path is None else str(robot_file.path),
+        "tube_names": list(robot_file.tube_names),
+        "rotation_deg": np.rad2deg(rotation),
+        "translation_mm": 1e3 * np.asarray(translation),
+        "converged": bool(np.asarray(solution.converged)),
+        "result": solution.message,
+        "newton_steps": int(np.asarray(solution.num_steps)),
+        "tip_position_mm": 1e3 * np.asarray(solution.tip_position),
+        "tip_rotation": np.asarray(solution.tip_rotation),
+        "base_torque_Nm": np.asarray(solution.base_torque),
+        "energy_J": np.asarray(solution.energy),
+        **_stability(solution),
+    }
+    if backbone:
+        record["s_mm"] = 1e3 * np.asarray(solution.s)
+        record["position_mm"] = 1e3 * np.asarray(solution.position)
+        record["twist_deg"] = np.rad2deg(np.asarray(solution.twist))
+        record["present"] = np.asarray(solution.present)
+    return _jsonable(record)
+
+
+def _print_solution(record: dict) -> None:
+    title = record["robot"] or "robot"
+    if record["file"]:
+        title += f"  ({record['file']})"
+    click.echo(title)
+    status = (
+        f"converged in {record['newton_steps']} Newton steps"
+        if record["converged"]
+        else f"NOT converged: {record['result']}"
+    )
+    if "stable" in record and record["converged"]:
+        kind = "stable" if record["stable"] else "UNSTABLE (the robot would not stay here)"
+        status += f"; {kind} equilibrium, stability margin {record['stability_margin']:.4g}"
+    click.echo(status)
+    if not record["converged"]:
+        return
+    x, y, z = record["tip_position_mm"]
+    click.echo(f"tip position (mm): x = {x:.3f}, y = {y:.3f}, z = {z:.3f}")
+    click.echo("tip frame (columns: body x, y, z in world coordinates):")
+    for row in record["tip_rotation"]:
+        click.echo("   " + "  ".join(f"{v:+.5f}" for v in row))
+    width = max(4, *(len(n) for n in record["tube_names"]))
+    click.echo(f"{'tube':<{width}}  rotation (deg)  translation (mm)  base torque (N m)")
+    for name, a, b, m in zip(
+        record["tube_names"],
+        record["rotation_deg"],
+        record["translation_mm"],
+        record["base_torque_Nm"],
+    ):
+        click.echo(f"{name:<{width}}  {a:>14.2f}  {b:>16.2f}  {m:>17.5f}")
+    click.echo(f"elastic energy: {record['energy_J']:.6g} J")
+
+
+def _for_picture(robot, rotation, translation, solution):
+    """The same equilibrium with more saved points along the backbone, for a smooth picture.
+
+    The default integrator saves only its steps (6 per section for the paper's robot);
+    re-solving with 32 steps per section from the solution itself takes one or two Newton
+    steps. The printed numbers always come from the default solve.
+    """
+    from ._integrator import FixedSteps
+    from ._solve import solve as solve_
+
+    steps = max(FixedSteps().for_robot(robot).steps, 32)
+    with _quiet_stability_warning():
+        fine = solve_(
+            robot,
+            rotation,
+            translation,
+            initial_guess=solution,
+            integrator=FixedSteps(steps=steps),
+            throw=False,
+        )
+    return fine if bool(np.asarray(fine.converged)) else solution
+
+
+def _save_solution_picture(robot, rotation, translation, solution, names, title, path) -> None:
+    solution = _for_picture(robot, rotation, translation, solution)
+    _use_agg()
+    import matplotlib.pyplot as plt
+
+    from ._plot import plot_backbone, plot_twist
+
+    fig = plt.figure(figsize=(11, 5))
+    plot_backbone(solution, fig.add_subplot(1, 2, 1, projection="3d"), tube_names=names)
+    plot_twist(solution, fig.add_subplot(1, 2, 2), tube_names=names, title="twist angles")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _echo_json(record) -> None:
+    click.echo(json.dumps(record, indent=2, allow_nan=False))
+
+
+# --------------------------------------------------------------------------------------
+# Commands
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="cannula_jax", prog_name="cannula")
+def cli():
+    """Equilibrium shapes of concentric-tube robots (cannula_jax).
+
+    Describe a robot in a TOML file (see examples/*.toml and the README's "Robot files"),
+    then solve it, plot it, sample its workspace or aim its tip. Lengths are in mm and
+    angles in degrees on the command line; tubes are listed innermost first.
+
+    \b
+    cannula demo                             the paper's Fig. 3 case, with a picture
+    cannula solve ROBOT.toml --plot s.png    shape, tip and torques of your robot
+    cannula workspace ROBOT.toml --samples 2000 --out ws.npz --plot ws.png
+    cannula ik ROBOT.toml --target-mm 10,-40,120
+    """
+    _enable_x64()
+
+
+@cli.command()
+@click.option(
+    "--plot",
+    "plot",
+    type=click.Path(dir_okay=False, writable=True),
+    default=DEMO_PICTURE,
+    show_default=True,
+    help="Where to save the picture (backbone and twist angles, PNG).",
+)
+@click.option("--no-plot", is_flag=True, help="Do not save a picture.")
+def demo(plot, no_plot):
+    """Solve the paper's Fig. 3 case and save a picture.
+
+    Rucker & Webster (2009): three identical quarter-circle tubes (OD 2 mm, ID 1 mm,
+    100 mm, E = 50 GPa) rotated to 90, 60 and -45 deg. The paper prints base torques
+    of -0.36, -0.16 and 0.52 N m.
+    """
+    from . import examples
+    from ._solve import solve
+
+    robot = examples.paper_robot()
+    rotation = np.asarray(examples.PAPER_FIG3_ROTATION)
+    with _quiet_stability_warning():
+        solution = solve(robot, rotation)
+    click.echo("Rucker & Webster (2009), Fig. 3: three quarter-circle tubes at 90, 60, -45 deg")
+    click.echo(f"converged in {int(np.asarray(solution.num_steps))} Newton steps")
+    tip = 1e3 * np.asarray(solution.tip_position)
+    click.echo(f"tip position (mm): x = {tip[0]:.3f}, y = {tip[1]:.3f}, z = {tip[2]:.3f}")
+    click.echo("tube  rotation (deg)  base torque (N m)   paper")
+    for i, (a, m, p) in enumerate(
+        zip(np.rad2deg(rotation), np.asarray(solution.base_torque), (-0.36, -0.16, 0.52))
+    ):
+        click.echo(f"{i + 1:>4}  {a:>14.1f}  {m:>17.4f}  {p:>6.2f}")
+    click.echo(f"elastic energy: {float(np.asarray(solution.energy)):.6f} J")
+    if not no_plot:
+        _save_solution_picture(
+            robot, rotation, None, solution, None, "Rucker & Webster (2009), Figs. 3 and 4", plot
+        )
+        click.echo(f"picture saved to {plot}")
+
+
+_ROBOT = click.argument(
+    "robot_file", metavar="ROBOT.toml", type=click.Path(exists=True, dir_okay=False)
+)
+
+
+@cli.command()
+@_ROBOT
+@click.option(
+    "--rotation-deg",
+    callback=_parse_floats,
+    metavar="A1,A2,...",
+    help="Base rotations, deg, innermost first (default: the file's [actuation]).",
+)
+@click.option(
+    "--translation-mm",
+    callback=_parse_floats,
+    metavar="B1,B2,...",
+    help="Translations beta_i <= 0, mm, innermost first (default: the file's [actuation]).",
+)
+@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
+@click.option(
+    "--backbone", is_flag=True, help="With --json: also the backbone s, p(s) and psi_i(s)."
+)
+@click.option(
+    "--plot",
+    type=click.Path(dir_okay=False, writable=True),
+    help="Save a picture (3D backbone and twist angles) to this PNG file.",
+)
+def solve(robot_file, rotation_deg, translation_mm, as_json, backbone, plot):
+    """Solve for the shape of the robot in ROBOT.toml.
+
+    Prints the tip position and frame, the base torques, the elastic energy and whether
+    the equilibrium is stable. Negative values go after an equals sign or a comma, e.g.
+    --translation-mm=-120,-100,-80.
+
+    Exit status: 0 when an equilibrium was found, 1 for invalid input, 2 when the solver
+    found no equilibrium.
+    """
+    from ._solve import solve as solve_
+
+    robot_file = _load(robot_file)
+    rotation, translation = _actuation(robot_file, rotation_deg, translation_mm)
+    with _user_errors("invalid actuation"), _quiet_stability_warning():
+        solution = solve_(robot_file.robot, rotation, translation, throw=False)
+    record = _solution_record(robot_file, rotation, translation, solution, backbone)
+    if as_json:
+        _echo_json(record)
+    else:
+        _print_solution(record)
+    if not record["converged"]:
+        click.echo(f"Error: no equilibrium found: {record['result']}", err=True)
+        click.get_current_context().exit(2)
+    if plot:
+        title = robot_file.name or pathlib.Path(robot_file.path).stem
+        names = list(robot_file.tube_names)
+        _save_solution_picture(
+            robot_file.robot, rotation, translation, solution, names, title, plot
+        )
+        if not as_json:
+            click.echo(f"picture saved to {plot}")
+
+
+def _fields(obj) -> dict:
+    """The array fields of a result object (an eqx.Module or dataclass), as NumPy."""
+    if dataclasses.is_dataclass(obj):
+        names = [f.name for f in dataclasses.fields(obj)]
+    else:
+        names = [k for k in vars(obj) if not k.startswith("_")]
+    out = {}
+    for name in names:
+        value = getattr(obj, name)
+        with contextlib.suppress(Exception):
+            array = np.asarray(value)
+            if array.dtype != object:
+                out[name] = array
+    return out
+
+
+@cli.command()
+@_ROBOT
+@click.option("--samples", type=click.IntRange(min=1), required=True, help="Number of actuations.")
+@click.option(
+    "--out",
+    type=click.Path(dir_okay=False, writable=True),
+    required=True,
+    help="Where to save the samples (NumPy .npz: every field of the workspace, SI units).",
+)
+@click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
+@click.option(
+    "--plot", type=click.Path(dir_okay=False, writable=True), help="Save a picture (PNG)."
+)
+@click.option(
+    "--kind",
+    type=click.Choice(["scatter", "density"]),
+    default="scatter",
+    show_default=True,
+    help="With --plot: a 3D scatter or a 2D density (x-z plane).",
+)
+def workspace(robot_file, samples, out, seed, plot, kind):
+    """Sample the workspace of the robot in ROBOT.toml.
+
+    Draws SAMPLES actuations within the translation constraints, solves them in batches
+    (with a progress bar) and saves tip positions, orientations, actuations, convergence
+    and stability flags to OUT.
+    """
+    import cannula_jax as cj
+
+    if not hasattr(cj, "workspace"):
+        raise click.ClickException("this version of cannula_jax has no cj.workspace yet.")
+    robot_file = _load(robot_file)
+    with _user_errors("workspace"), _quiet_stability_warning():
+        result = cj.workspace(robot_file.robot, samples, seed=seed, progress=True)
+    arrays = _fields(result)
+    arrays["tube_names"] = np.asarray(robot_file.tube_names)
+    np.savez(out, **arrays)
+    converged = np.asarray(result.converged).astype(bool)
+    summary = f"{int(converged.sum())} of {converged.size} samples converged"
+    if hasattr(result, "stable"):
+        summary += f", {int(np.asarray(result.stable).astype(bool).sum())} stable"
+    click.echo(summary)
+    tips = 1e3 * np.asarray(result.tip_position)[converged]
+    if tips.size:
+        low, high = tips.min(axis=0), tips.max(axis=0)
+        click.echo(
+            "tip range (mm): "
+            + ", ".join(f"{c} {lo:.1f} to {hi:.1f}" for c, lo, hi in zip("xyz", low, high))
+        )
+    click.echo(f"samples saved to {out}")
+    if plot:
+        _use_agg()
+        import matplotlib.pyplot as plt
+
+        from ._plot import plot_workspace
+
+        ax = plot_workspace(result, kind=kind)
+        ax.figure.savefig(plot, dpi=120)
+        plt.close(ax.figure)
+        click.echo(f"picture saved to {plot}")
+
+
+@cli.command()
+@_ROBOT
+@click.option(
+    "--target-mm",
+    callback=_parse_floats,
+    required=True,
+    metavar="X,Y,Z",
+    help="Target tip position, mm (world frame: z along the insertion axis).",
+)
+@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
+@click.option(
+    "--plot",
+    type=click.Path(dir_okay=False, writable=True),
+    help="Save a picture of the final shape (PNG).",
+)
+def ik(robot_file, target_mm, as_json, plot):
+    """Find an actuation that puts the tip of the robot in ROBOT.toml at a target.
+
+    Starts from the file's [actuation]. An unreachable target is not an error: the
+    command reports the closest point it reached and exits with status 2.
+    """
+    import cannula_jax as cj
+
+    if not hasattr(cj, "inverse_kinematics"):
+        raise click.ClickException("this version of cannula_jax has no cj.inverse_kinematics yet.")
+    if len(target_mm) != 3:
+        raise click.BadParameter(
+            f"expected 3 numbers X,Y,Z; got {len(target_mm)}.", param_hint="--target-mm"
+        )
+    robot_file = _load(robot_file)
+    target = 1e-3 * np.asarray(target_mm)
+    with _user_errors("inverse kinematics"), _quiet_stability_warning():
+        result = _call_ik(cj, robot_file, target)
+    record = _ik_record(robot_file, target, result)
+    if as_json:
+        _echo_json(record)
+    else:
+        _print_ik(record)
+    if plot and record.get("tip_position_mm") is not None:
+        from ._solve import solve as solve_
+
+        solution_rotation = np.deg2rad(record["rotation_deg"])
+        solution_translation = 1e-3 * np.asarray(record["translation_mm"])
+        with _quiet_stability_warning():
+            solution = solve_(
+                robot_file.robot, solution_rotation, solution_translation, throw=False
+            )
+        if bool(np.asarray(solution.converged)):
+            title = f"target ({', '.join(f'{v:g}' for v in target_mm)}) mm"
+            names = list(robot_file.tube_names)
+            _save_solution_picture(
+                robot_file.robot,
+                solution_rotation,
+                solution_translation,
+                solution,
+                names,
+                title,
+                plot,
+            )
+            if not as_json:
+                click.echo(f"picture saved to {plot}")
+    if not record["success"]:
+        click.get_current_context().exit(2)
+
+
+def _call_ik(cj, robot_file, target):
+    return cj.inverse_kinematics(
+        robot_file.robot,
+        target,
+        initial_actuation=(robot_file.rotation, robot_file.translation),
+    )
+
+
+def _ik_record(robot_file, target, result) -> dict:
+    def get(*names):
+        for name in names:
+            if hasattr(result, name):
+                return getattr(result, name)
+        return None
+
+    status = get("message", "status")
+    record = {
+        "robot": robot_file.name,
+        "file": None if robot_file.path is None else str(robot_file.path),
+        "tube_names": list(robot_file.tube_names),
+        "target_mm": 1e3 * target,
+        "success": bool(np.asarray(get("success"))),
+        "status": status if isinstance(status, str) else _jsonable(status),
+        "iterations": get("num_iterations", "num_steps"),
+        "rotation_deg": np.rad2deg(np.asarray(get("rotation"))),
+        "translation_mm": 1e3 * np.asarray(get("translation")),
+        "tip_position_mm": 1e3 * np.asarray(get("tip_position")),
+        "position_error_mm": 1e3 * np.asarray(get("position_error")),
+    }
+    return _jsonable(record)
+
+
+def _print_ik(record: dict) -> None:
+    click.echo(record["robot"] or "robot")
+    target = ", ".join(f"{v:.3f}" for v in record["target_mm"])
+    outcome = "reached" if record["success"] else "NOT reached"
+    click.echo(f"target (mm): ({target}) {outcome}: {record['status']}")
+    if record["tip_position_mm"] is not None:
+        tip = ", ".join(f"{v:.3f}" for v in record["tip_position_mm"])
+        click.echo(f"tip (mm): ({tip}), error {record['position_error_mm']:.4g} mm")
+    click.echo(f"iterations: {record['iterations']}")
+    width = max(4, *(len(n) for n in record["tube_names"]))
+    click.echo(f"{'tube':<{width}}  rotation (deg)  translation (mm)")
+    for name, a, b in zip(record["tube_names"], record["rotation_deg"], record["translation_mm"]):
+        click.echo(f"{name:<{width}}  {a:>14.2f}  {b:>16.2f}")
+
+
+def main(argv=None):
+    """Entry point of the `cannula` console script (and `python -m cannula_jax`)."""
+    return cli.main(args=argv, prog_name="cannula")

@@ -1,0 +1,490 @@
+r"""Robot files: a concentric-tube robot described in TOML, with units in the field names.
+
+A file lists the tubes innermost first, one `[[tube]]` table each, and optionally a default
+actuation:
+
+```toml
+name = "3-tube test robot"
+
+[[tube]]
+name = "inner"
+outer_diameter_mm = 0.92
+inner_diameter_mm = 0.80
+youngs_modulus_gpa = 65
+poisson_ratio = 0.32          # or shear_modulus_gpa
+length_mm = 250               # base to tip
+precurvature = { kind = "arc", start_mm = 190, curvature_per_m = 25 }
+
+[actuation]
+rotation_deg = [0, 0, 0]      # alpha_i, one per tube, innermost first
+translation_mm = [-120, -100, -80]   # beta_i <= 0
+```
+
+The precurvature kinds mirror the Python classes: `"straight"` ([`Straight`][]), `"arc"`
+([`Arc`][]: `curvature_per_m` or `radius_mm`, `start_mm`), `"helix"` ([`Helix`][]:
+`curvature_per_m`, `torsion_per_m`, `start_mm`) and `"piecewise"` ([`Piecewise`][]:
+`starts_mm`, `curvatures_per_m`, `torsions_per_m`). `start_mm` is the arc length from the
+tube's base at which the curved part begins (default 0).
+
+Everything is checked before a single array is built, and every problem is reported at once,
+each naming the file, the tube and the field, and saying what is expected. Unknown keys are
+errors (with a "did you mean" hint), because a misspelt optional key would otherwise be
+silently ignored and the robot quietly wrong.
+"""
+
+import dataclasses
+import difflib
+import math
+import pathlib
+import tomllib
+import warnings
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from ._precurvature import AbstractPrecurvature, Arc, Helix, Piecewise, Straight
+from ._robot import NestingWarning, Robot, actuation_violations
+from ._tube import Tube
+
+_TOP_KEYS = ("name", "description", "idealised_nesting", "tube", "actuation")
+_TUBE_KEYS = (
+    "name",
+    "outer_diameter_mm",
+    "inner_diameter_mm",
+    "youngs_modulus_gpa",
+    "poisson_ratio",
+    "shear_modulus_gpa",
+    "length_mm",
+    "precurvature",
+)
+_ACTUATION_KEYS = ("rotation_deg", "translation_mm")
+_PRECURVATURE_KEYS = {
+    "straight": ("kind",),
+    "arc": ("kind", "curvature_per_m", "radius_mm", "start_mm"),
+    "helix": ("kind", "curvature_per_m", "torsion_per_m", "start_mm"),
+    "piecewise": ("kind", "starts_mm", "curvatures_per_m", "torsions_per_m"),
+}
+
+
+class RobotFileError(ValueError):
+    """A robot file (or dict) that is malformed or describes an impossible robot.
+
+    `problems` lists every problem found, each naming the tube and the field; `str(error)`
+    starts with the file's name.
+    """
+
+    def __init__(self, source: str, problems: list[str]):
+        self.source = source
+        self.problems = list(problems)
+        if len(self.problems) == 1:
+            text = f"{source}: {self.problems[0]}"
+        else:
+            lines = "\n".join(f"  - {p}" for p in self.problems)
+            text = f"{source}: {len(self.problems)} problems:\n{lines}"
+        super().__init__(text)
+
+
+@dataclasses.dataclass(frozen=True)
+class RobotFile:
+    """What a robot file describes: the robot and its default actuation, in SI units.
+
+    **Attributes:**
+
+    - `robot`: the [`Robot`][], tubes innermost first.
+    - `rotation`: `(n,)` default base rotations $\\alpha_i$, rad (the file's
+      `[actuation] rotation_deg`; zeros if absent).
+    - `translation`: `(n,)` default translations $\\beta_i \\le 0$, m (the file's
+      `translation_mm`; zeros if absent).
+    - `tube_names`: one name per tube (`"tube 1"`, ... where the file gives none).
+    - `name`, `description`: the file's own, or `None`.
+    - `path`: where it was read from (`None` for [`robot_from_dict`][]).
+
+    So `cj.solve(f.robot, f.rotation, f.translation)` solves the file's default actuation.
+    """
+
+    robot: Robot
+    rotation: np.ndarray
+    translation: np.ndarray
+    tube_names: tuple[str, ...]
+    name: str | None = None
+    description: str | None = None
+    path: pathlib.Path | None = None
+
+
+def load_robot(path: str | pathlib.Path) -> RobotFile:
+    """Read a robot file (TOML; format in the README, "Robot files").
+
+    **Arguments:**
+
+    - `path`: the `.toml` file.
+
+    **Returns:** a [`RobotFile`][].
+
+    **Raises:** [`RobotFileError`][] (a `ValueError`) naming the file, the tube and the field
+    for a malformed or physically invalid file; `FileNotFoundError` if there is no such file.
+    """
+    path = pathlib.Path(path)
+    with path.open("rb") as f:
+        try:
+            data = tomllib.load(f)
+        except tomllib.TOMLDecodeError as error:
+            raise RobotFileError(str(path), [f"not valid TOML: {error}."]) from None
+        except UnicodeDecodeError as error:
+            raise RobotFileError(str(path), [f"not valid UTF-8 text: {error}."]) from None
+    return _build(data, str(path), path)
+
+
+def robot_from_dict(data: Mapping[str, Any], *, source: str = "<dict>") -> RobotFile:
+    """Build a [`RobotFile`][] from the dict a robot file parses to (same keys and units).
+
+    **Arguments:**
+
+    - `data`: e.g. `{"tube": [{"outer_diameter_mm": 0.92, ...}], "actuation": {...}}`.
+    - `source`: how error messages name the input.
+    """
+    if not isinstance(data, Mapping):
+        raise RobotFileError(source, [f"expected a table (dict); got {type(data).__name__}."])
+    return _build(data, source, None)
+
+
+# --------------------------------------------------------------------------------------
+# Validation. Each helper appends to `problems` and returns None for a bad value, so that
+# one pass reports everything wrong with a file.
+
+
+def _unknown_keys(table: Mapping, allowed, where: str, problems: list[str], hint=None) -> set:
+    """Report keys not in `allowed`; return the allowed keys suggested as corrections."""
+    suggested = set()
+    for key in table:
+        if key in allowed:
+            continue
+        message = f"{where}unknown key `{key}`"
+        extra = hint(key) if hint is not None else None
+        close = difflib.get_close_matches(str(key), list(allowed), n=1, cutoff=0.6)
+        if extra:
+            message += f" ({extra})."
+        elif close:
+            message += f"; did you mean `{close[0]}`?"
+            suggested.add(close[0])
+        else:
+            message += f"; expected one of {', '.join(f'`{k}`' for k in allowed)}."
+        problems.append(message)
+    return suggested
+
+
+def _is_number(value) -> bool:
+    # bool is an int in Python, but `length_mm = true` is certainly a mistake.
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _number(table, key, where, problems, expected, check=None) -> float | None:
+    """The number `table[key]`; `check(x)` returns an error text or None."""
+    value = table[key]
+    if not _is_number(value) or not math.isfinite(value):
+        problems.append(f"{where}`{key}`: expected {expected}; got {value!r}.")
+        return None
+    value = float(value)
+    error = check(value) if check is not None else None
+    if error:
+        problems.append(f"{where}`{key}`: expected {expected}; got {value:g} ({error}).")
+        return None
+    return value
+
+
+def _numbers(table, key, where, problems, expected, length=None) -> list[float] | None:
+    value = table[key]
+    count = f"{length} numbers" if length is not None else "a non-empty list of numbers"
+    if (
+        not isinstance(value, list)
+        or len(value) == 0
+        or not all(_is_number(v) and math.isfinite(v) for v in value)
+    ):
+        problems.append(f"{where}`{key}`: expected {count} ({expected}); got {value!r}.")
+        return None
+    if length is not None and len(value) != length:
+        problems.append(
+            f"{where}`{key}`: expected {count} ({expected}); got {len(value)}: {value!r}."
+        )
+        return None
+    return [float(v) for v in value]
+
+
+def _positive(x):
+    return None if x > 0 else "must be > 0"
+
+
+def _tube_label(index: int, table: Mapping) -> str:
+    name = table.get("name") if isinstance(table, Mapping) else None
+    return f'tube {index} ("{name}")' if isinstance(name, str) else f"tube {index}"
+
+
+def _precurvature(
+    table, length_mm, where, problems
+) -> tuple[AbstractPrecurvature | None, list[float]]:
+    """The precurvature and its section starts in mm (for the range check)."""
+    if not isinstance(table, Mapping):
+        problems.append(
+            f"{where}`precurvature`: expected a table such as "
+            f'{{ kind = "arc", curvature_per_m = 10, start_mm = 50 }}; got {table!r}.'
+        )
+        return None, []
+    kinds = ", ".join(f'"{k}"' for k in _PRECURVATURE_KEYS)
+    kind = table.get("kind")
+    if kind not in _PRECURVATURE_KEYS:
+        close = difflib.get_close_matches(str(kind), list(_PRECURVATURE_KEYS), n=1)
+        hint = f'; did you mean "{close[0]}"?' if close else "."
+        got = "nothing" if kind is None else repr(kind)
+        problems.append(f"{where}precurvature `kind`: expected one of {kinds}; got {got}{hint}")
+        return None, []
+    allowed = _PRECURVATURE_KEYS[kind]
+    where = f'{where}precurvature (kind "{kind}"): '
+
+    def belongs_elsewhere(key):
+        users = [k for k, keys in _PRECURVATURE_KEYS.items() if key in keys and k != kind]
+        if users:
+            return f'not used by kind "{kind}"; it belongs to kind "{users[0]}"'
+        return None
+
+    before = len(problems)
+    _unknown_keys(table, allowed, where, problems, hint=belongs_elsewhere)
+    curvature_text = "a curvature in 1/m (positive bends towards the tube's -y)"
+
+    def start_check(x):
+        if x < 0:
+            return "arc length from the tube's base must be >= 0"
+        if length_mm is not None and x > length_mm:
+            return f"beyond the tube's end, `length_mm` = {length_mm:g}"
+        return None
+
+    start_text = "the arc length from the tube's base where the curved part begins, mm"
+    start = 0.0
+    if "start_mm" in table:
+        start = _number(table, "start_mm", where, problems, start_text, start_check)
+    if kind == "straight":
+        return Straight(), []
+    if kind == "arc":
+        if ("curvature_per_m" in table) == ("radius_mm" in table):
+            problems.append(
+                f"{where}give exactly one of `curvature_per_m` (1/m) and `radius_mm` "
+                "(the arc's radius, mm; curvature = 1000 / radius_mm)."
+            )
+            return None, []
+        if "radius_mm" in table:
+            radius = _number(table, "radius_mm", where, problems, "a radius in mm", _positive)
+            curvature = None if radius is None else 1e3 / radius
+        else:
+            curvature = _number(table, "curvature_per_m", where, problems, curvature_text)
+        if len(problems) > before:
+            return None, []
+        return Arc(curvature=curvature, start=start * 1e-3), [start]
+    if kind == "helix":
+        for key in ("curvature_per_m", "torsion_per_m"):
+            if key not in table:
+                problems.append(f"{where}missing `{key}` (1/m).")
+        if len(problems) > before:
+            return None, []
+        curvature = _number(table, "curvature_per_m", where, problems, curvature_text)
+        torsion_text = "a torsion in 1/m (positive: a right-handed helix)"
+        torsion = _number(table, "torsion_per_m", where, problems, torsion_text)
+        if len(problems) > before:
+            return None, []
+        return Helix(curvature=curvature, torsion=torsion, start=start * 1e-3), [start]
+    # piecewise
+    for key in ("starts_mm", "curvatures_per_m"):
+        if key not in table:
+            problems.append(f"{where}missing `{key}` (a list, one entry per section).")
+    if len(problems) > before:
+        return None, []
+    starts = _numbers(table, "starts_mm", where, problems, "section starts from the base, mm")
+    count = None if starts is None else len(starts)
+    curvatures = _numbers(table, "curvatures_per_m", where, problems, "1/m, one per section", count)
+    torsions = None
+    if "torsions_per_m" in table:
+        torsions = _numbers(table, "torsions_per_m", where, problems, "1/m, one per section", count)
+    if starts is not None:
+        if any(b < a for a, b in zip(starts, starts[1:])):
+            problems.append(f"{where}`starts_mm`: expected increasing values; got {starts}.")
+        for x in starts:
+            error = start_check(x)
+            if error:
+                problems.append(f"{where}`starts_mm`: {x:g} mm is {error}.")
+                break
+    if len(problems) > before:
+        return None, []
+    precurvature = Piecewise(
+        starts=[x * 1e-3 for x in starts], curvatures=curvatures, torsions=torsions
+    )
+    return precurvature, starts
+
+
+def _tube(index, table, problems) -> tuple[Tube | None, str, dict]:
+    label = _tube_label(index, table)
+    where = f"{label}: "
+    if not isinstance(table, Mapping):
+        problems.append(f"{label}: expected a table of fields; got {table!r}.")
+        return None, label, {}
+    before = len(problems)
+
+    def hint(key):
+        if key in ("kind", "curvature_per_m", "radius_mm", "torsion_per_m", "start_mm"):
+            return (
+                "precurvature fields go in the tube's `precurvature` table, e.g. "
+                f'precurvature = {{ kind = "arc", {key} = ... }}'
+            )
+        return None
+
+    suggested = _unknown_keys(table, _TUBE_KEYS, where, problems, hint=hint)
+    if "name" in table and not isinstance(table["name"], str):
+        problems.append(f"{where}`name`: expected a string; got {table['name']!r}.")
+    for key in ("outer_diameter_mm", "inner_diameter_mm", "youngs_modulus_gpa", "length_mm"):
+        if key not in table and key not in suggested:  # a misspelling was reported above
+            problems.append(f"{where}missing `{key}`.")
+    material = {"poisson_ratio", "shear_modulus_gpa"}
+    if ("poisson_ratio" in table) == ("shear_modulus_gpa" in table) and not (material & suggested):
+        problems.append(
+            f"{where}give exactly one of `poisson_ratio` and `shear_modulus_gpa` "
+            "(G = E / (2 (1 + nu)))."
+        )
+    values = {}
+    specs = {
+        "outer_diameter_mm": ("a positive outer diameter in mm", _positive),
+        "inner_diameter_mm": (
+            "an inner diameter in mm, >= 0 (0 for a solid wire)",
+            lambda x: None if x >= 0 else "must be >= 0",
+        ),
+        "youngs_modulus_gpa": ("a positive Young's modulus in GPa (nitinol: 50-80)", _positive),
+        "shear_modulus_gpa": ("a positive shear modulus in GPa", _positive),
+        "poisson_ratio": (
+            "a Poisson ratio in (-1, 0.5] (nitinol: about 0.3)",
+            lambda x: None if -1.0 < x <= 0.5 else "outside (-1, 0.5]",
+        ),
+        "length_mm": ("a positive length in mm, base to tip", _positive),
+    }
+    for key, (expected, check) in specs.items():
+        if key in table:
+            values[key] = _number(table, key, where, problems, expected, check)
+    od, id_ = values.get("outer_diameter_mm"), values.get("inner_diameter_mm")
+    if od is not None and id_ is not None and id_ >= od:
+        problems.append(
+            f"{where}`inner_diameter_mm`: expected less than `outer_diameter_mm` = {od:g}; "
+            f"got {id_:g}."
+        )
+    precurvature = Straight()
+    if "precurvature" in table:
+        precurvature, _ = _precurvature(
+            table["precurvature"], values.get("length_mm"), where, problems
+        )
+    if len(problems) > before:
+        return None, label, values
+    material = (
+        dict(poisson_ratio=values["poisson_ratio"])
+        if "poisson_ratio" in values
+        else dict(shear_modulus=values["shear_modulus_gpa"] * 1e9)
+    )
+    try:
+        tube = Tube(
+            outer_diameter=od * 1e-3,
+            inner_diameter=id_ * 1e-3,
+            youngs_modulus=values["youngs_modulus_gpa"] * 1e9,
+            length=values["length_mm"] * 1e-3,
+            precurvature=precurvature,
+            **material,
+        )
+    except ValueError as error:  # a check of Tube's own that the file checks missed
+        problems.append(f"{where}{error}")
+        return None, label, values
+    return tube, label, values
+
+
+def _build(data: Mapping, source: str, path: pathlib.Path | None) -> RobotFile:
+    problems: list[str] = []
+    _unknown_keys(data, _TOP_KEYS, "", problems)
+    for key in ("name", "description"):
+        if key in data and not isinstance(data[key], str):
+            problems.append(f"`{key}`: expected a string; got {data[key]!r}.")
+    idealised = data.get("idealised_nesting", False)
+    if not isinstance(idealised, bool):
+        problems.append(f"`idealised_nesting`: expected true or false; got {idealised!r}.")
+        idealised = False
+    tables = data.get("tube")
+    if tables is None or not isinstance(tables, list) or len(tables) == 0:
+        problems.append(
+            "expected at least one `[[tube]]` table (one per tube, innermost first); "
+            + ("found none." if tables is None else f"got `tube = {tables!r}`.")
+        )
+        raise RobotFileError(source, problems)
+
+    tubes, labels, values = [], [], []
+    for index, table in enumerate(tables, start=1):
+        tube, label, value = _tube(index, table, problems)
+        tubes.append(tube)
+        labels.append(label)
+        values.append(value)
+    n = len(tubes)
+
+    if not idealised:
+        for k in range(n - 1):
+            od = values[k].get("outer_diameter_mm")
+            id_next = values[k + 1].get("inner_diameter_mm")
+            if od is not None and id_next is not None and od > id_next:
+                problems.append(
+                    f"{labels[k]}: `outer_diameter_mm` = {od:g} does not fit inside "
+                    f"{labels[k + 1]} (`inner_diameter_mm` = {id_next:g}): expected an "
+                    "outer diameter <= the next tube's inner diameter (tubes are listed "
+                    "innermost first). To solve such tubes as if they were concentric, as "
+                    "the paper's examples do, set `idealised_nesting = true` at the top of "
+                    "the file."
+                )
+
+    actuation = data.get("actuation", {})
+    rotation = translation = None
+    where = "[actuation] "
+    if not isinstance(actuation, Mapping):
+        problems.append(f"`actuation`: expected a table; got {actuation!r}.")
+        actuation = {}
+    _unknown_keys(actuation, _ACTUATION_KEYS, where, problems)
+    if "rotation_deg" in actuation:
+        rotation = _numbers(
+            actuation, "rotation_deg", where, problems, "base rotations, one per tube", n
+        )
+    if "translation_mm" in actuation:
+        translation = _numbers(
+            actuation,
+            "translation_mm",
+            where,
+            problems,
+            "translations beta_i <= 0, one per tube, innermost first",
+            n,
+        )
+    if problems:
+        raise RobotFileError(source, problems)
+
+    with warnings.catch_warnings():
+        # Nesting was either checked above or declared idealised by the file.
+        warnings.simplefilter("ignore", NestingWarning)
+        robot = Robot(tubes)
+    rotation = np.deg2rad(np.asarray(rotation if rotation is not None else np.zeros(n)))
+    translation = 1e-3 * np.asarray(translation if translation is not None else np.zeros(n))
+    violations = actuation_violations(robot, rotation, translation)
+    if violations:
+        raise RobotFileError(
+            source,
+            [
+                f"[actuation] `translation_mm` = {(translation * 1e3).tolist()}: {v}"
+                for v in violations
+            ],
+        )
+    names = tuple(
+        t["name"] if isinstance(t.get("name"), str) else f"tube {i}"
+        for i, t in enumerate(tables, start=1)
+    )
+    return RobotFile(
+        robot=robot,
+        rotation=rotation,
+        translation=translation,
+        tube_names=names,
+        name=data.get("name"),
+        description=data.get("description"),
+        path=path,
+    )
