@@ -13,6 +13,11 @@ from ._integrator import (
     Adaptive as Adaptive,
     FixedSteps as FixedSteps,
 )
+from ._plot import (
+    plot_backbone as plot_backbone,
+    plot_twist as plot_twist,
+    plot_workspace as plot_workspace,
+)
 from ._precurvature import (
     AbstractPrecurvature as AbstractPrecurvature,
     AbstractSmoothPrecurvature as AbstractSmoothPrecurvature,
@@ -22,6 +27,12 @@ from ._precurvature import (
     Straight as Straight,
 )
 from ._robot import NestingWarning as NestingWarning, Robot as Robot
+from ._robot_file import (
+    RobotFile as RobotFile,
+    RobotFileError as RobotFileError,
+    load_robot as load_robot,
+    robot_from_dict as robot_from_dict,
+)
 from ._solution import (
     RESULTS as RESULTS,
     ConvergenceError as ConvergenceError,
