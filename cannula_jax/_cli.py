@@ -174,7 +174,7 @@ def _print_solution(record: dict) -> None:
         title += f"  ({record['file']})"
     click.echo(title)
     status = (
-        f"converged in {record['newton_steps']} Newton steps"
+        f"converged ({record['newton_steps']} Newton steps)"
         if record["converged"]
         else f"NOT converged: {record['result']}"
     )
@@ -266,7 +266,7 @@ def cli():
     _enable_x64()
 
 
-@cli.command()
+@cli.command(short_help="The paper's Fig. 3 case: tip, base torques and a picture.")
 @click.option(
     "--plot",
     "plot",
@@ -291,7 +291,7 @@ def demo(plot, no_plot):
     with _quiet_stability_warning():
         solution = solve(robot, rotation)
     click.echo("Rucker & Webster (2009), Fig. 3: three quarter-circle tubes at 90, 60, -45 deg")
-    click.echo(f"converged in {int(np.asarray(solution.num_steps))} Newton steps")
+    click.echo(f"converged ({int(np.asarray(solution.num_steps))} Newton steps)")
     tip = 1e3 * np.asarray(solution.tip_position)
     click.echo(f"tip position (mm): x = {tip[0]:.3f}, y = {tip[1]:.3f}, z = {tip[2]:.3f}")
     click.echo("tube  rotation (deg)  base torque (N m)   paper")
@@ -339,8 +339,8 @@ def solve(robot_file, rotation_deg, translation_mm, as_json, backbone, plot):
     """Solve for the shape of the robot in ROBOT.toml.
 
     Prints the tip position and frame, the base torques, the elastic energy and whether
-    the equilibrium is stable. Negative values go after an equals sign or a comma, e.g.
-    --translation-mm=-120,-100,-80.
+    the equilibrium is stable, e.g.
+    `cannula solve examples/test_robot.toml --translation-mm -120,-100,-80 --json`.
 
     Exit status: 0 when an equilibrium was found, 1 for invalid input, 2 when the solver
     found no equilibrium.
