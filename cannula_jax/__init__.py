@@ -7,7 +7,11 @@ translations. Units are SI; tubes are listed innermost first.
 """
 
 from . import examples as examples
-from ._equilibria import equilibria as equilibria
+from ._equilibria import (
+    SnapCheck as SnapCheck,
+    equilibria as equilibria,
+    snap_free as snap_free,
+)
 from ._integrator import (
     AbstractIntegrator as AbstractIntegrator,
     Adaptive as Adaptive,

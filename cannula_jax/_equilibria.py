@@ -108,14 +108,117 @@ def equilibria(
         atol,
         int(max_steps),
     )
-    converged = np.asarray(batch.converged)
-    zeta = np.asarray(batch.base_twist_rate)
-    energy = np.asarray(batch.energy)
+    index = _distinct(
+        np.asarray(batch.base_twist_rate),
+        np.asarray(batch.converged),
+        np.asarray(batch.energy),
+        distinct,
+    )
+    return jtu.tree_map(lambda x: x[index], batch)
+
+
+def _distinct(zeta, converged, energy, distinct):
+    """Indices of the distinct converged roots, lowest energy first."""
     order = [i for i in np.argsort(np.where(converged, energy, np.inf)) if converged[i]]
     scale = 1.0 + (np.max(np.abs(zeta[converged])) if converged.any() else 0.0)
     kept: list[int] = []
     for i in order:
         if all(np.max(np.abs(zeta[i] - zeta[j])) > distinct * scale for j in kept):
             kept.append(i)
-    index = np.asarray(kept, dtype=int)
-    return jtu.tree_map(lambda x: x[index], batch)
+    return np.asarray(kept, dtype=int)
+
+
+class SnapCheck(eqx.Module):
+    """The result of [`snap_free`][].
+
+    **Attributes:**
+
+    - `snap_free`: bool, no unstable equilibrium was found anywhere on the grid.
+    - `worst_margin`: the smallest `stability_margin` of any equilibrium found (<= 0 iff
+      the design snaps somewhere on the grid).
+    - `worst_rotation`, `worst_translation`: `(n,)` the actuation where it was found.
+    - `rotations`, `translations`: `(g, n)` the actuations checked.
+    - `num_equilibria`: `(g,)` distinct equilibria found at each.
+    """
+
+    snap_free: bool = eqx.field(static=True)
+    worst_margin: float = eqx.field(static=True)
+    worst_rotation: np.ndarray
+    worst_translation: np.ndarray
+    rotations: np.ndarray
+    translations: np.ndarray
+    num_equilibria: np.ndarray
+
+
+def snap_free(
+    robot: Robot,
+    translations: ArrayLike | None = None,
+    *,
+    rotations_per_tube: int = 8,
+    starts_per_tube: int | None = None,
+    scales: tuple[float, ...] = (1.0, 1.6),
+    integrator: AbstractIntegrator = FixedSteps(),
+    max_steps: int = 60,
+    distinct: float = 1e-6,
+) -> SnapCheck:
+    r"""The design test: can this robot snap anywhere in its actuation range?
+
+    A robot snaps iff some actuation has an unstable equilibrium: equilibria then come in
+    several branches joined at folds, and rotating through a fold makes the robot jump.
+    If every equilibrium everywhere is a non-degenerate minimum, the degree argument
+    ($\sum (-1)^{\text{index}} = 1$) leaves exactly one, and it never snaps. This test
+    samples the relative base rotations of tubes 2..n on a grid of `rotations_per_tube`
+    angles each (the worst case of two tubes, a relative rotation of $\pi$, is on it), at
+    every row of `translations` (`(m, n)`, default: all zero), runs [`equilibria`][] at
+    each, and reports the worst stability margin. Use [`two_tube_snap_free`][] for the
+    closed form of two fully overlapping tubes; use the `stability_margin` of chosen
+    actuations as a differentiable penalty in design optimisation.
+
+    A sampled check, not a proof: a snapping region smaller than the grid can be missed.
+    """
+    n = robot.num_tubes
+    if translations is None:
+        translations = np.zeros((1, n))
+    translations = np.atleast_2d(np.asarray(translations, dtype=float))
+    if translations.shape[1] != n:
+        raise ValueError(
+            f"snap_free: `translations` must have shape (m, {n}); got {translations.shape}."
+        )
+    grid = start_shifts(n, int(rotations_per_tube))
+    rotations = np.concatenate([grid] * translations.shape[0])
+    trans = np.repeat(translations, grid.shape[0], axis=0)
+    for j in range(rotations.shape[0]):
+        check_actuation("snap_free", robot, rotations[j], trans[j])
+    if starts_per_tube is None:
+        starts_per_tube = {1: 1, 2: 12, 3: 8}.get(n, 4)
+    shifts = start_shifts(n, int(starts_per_tube))
+    if isinstance(integrator, FixedSteps):
+        integrator = integrator.for_robot(robot)
+    dtype = jnp.result_type(float)
+    tol = _default_tolerance(dtype)
+    batch = eqx.filter_jit(
+        jax.vmap(
+            lambda a, b: _multistart(
+                robot, a, b, shifts, np.asarray(scales), integrator, tol, tol, int(max_steps)
+            )
+        )
+    )(jnp.asarray(rotations, dtype), jnp.asarray(trans, dtype))
+    converged = np.asarray(batch.converged)
+    zeta = np.asarray(batch.base_twist_rate)
+    energy = np.asarray(batch.energy)
+    margin = np.asarray(batch.stability_margin)
+    counts, worst, where = [], np.inf, 0
+    for j in range(rotations.shape[0]):
+        kept = _distinct(zeta[j], converged[j], energy[j], distinct)
+        counts.append(len(kept))
+        if len(kept) and np.min(margin[j, kept]) < worst:
+            worst, where = float(np.min(margin[j, kept])), j
+    return SnapCheck(
+        snap_free=bool(worst > 0),
+        worst_margin=float(worst),
+        worst_rotation=rotations[where],
+        worst_translation=trans[where],
+        rotations=rotations,
+        translations=trans,
+        num_equilibria=np.asarray(counts),
+    )

@@ -55,15 +55,19 @@ def _choose_branch(robot, rotation, translation, guess, integrator, secs, rtol, 
     equilibrium is taken (failing that, the first converged one). Returns the twist rates
     and the index of the start they came from (0: `guess`).
     """
+    # No derivatives flow through the choice (a while loop cannot be reverse-differentiated);
+    # the caller converges once more from the result with the implicit adjoint.
+    robot, rotation, translation, guess, secs = jax.lax.stop_gradient(
+        (robot, rotation, translation, guess, secs)
+    )
     shifts = jnp.concatenate(
         [jnp.zeros((1, robot.num_tubes), guess.dtype), retry_shifts(robot.num_tubes, guess.dtype)]
     )
-    fixed = jax.lax.stop_gradient(robot)
 
     def start(k):
         # Computed only when the loop gets that far: the retries cost nothing when the
         # first equilibrium is stable.
-        shifted = rigid_guess(fixed, rotation + shifts[k], translation, integrator, secs)
+        shifted = rigid_guess(robot, rotation + shifts[k], translation, integrator, secs)
         return jnp.where(k == 0, guess, shifted)
 
     # One loop for the first start and the retries, so that Newton is traced (and

@@ -77,7 +77,7 @@ def focal_determinant(
             lambda section: (robot, translation, section),
             save=True,
         )
-        return ys.torque / GJ
+        return ys.torque / GJ[None, :]
 
     # Forward mode: n tangents through one integration, the Jacobi fields themselves.
     jac = jax.jacfwd(moments)(zeta)  # (points, n, n)

@@ -69,3 +69,40 @@ def assert_close(name, actual, expected, atol, rtol=0.0):
 
 def as_array(x):
     return jnp.asarray(x, dtype=jnp.float64)
+
+
+def two_tube_near_threshold(fraction, transmission=0.0, unequal=False, length=0.1, nu=0.3):
+    """Two fully overlapping circular tubes whose lambda is `fraction` of the snapping
+    threshold, found from the closed form (Gilbert et al. 2016):
+    lambda L^2 = (pi/2)^2 without transmissions, sqrt(lambda) L_t tan(sqrt(lambda) L) = 1
+    with straight transmissions of length L_t. Returns (robot, translation, lambda)."""
+    from scipy.optimize import brentq
+
+    geometry = [(1.6e-3, 1.2e-3), (2.2e-3, 1.8e-3)] if unequal else [(2e-3, 1e-3)] * 2
+    ratio = 0.5 if unequal else 1.0  # kappa_2 / kappa_1
+    E = 50e9
+    EI = [E * np.pi * (od**4 - id_**4) / 64 for od, id_ in geometry]
+    GJ = [E / (2 * (1 + nu)) * np.pi * (od**4 - id_**4) / 32 for od, id_ in geometry]
+    # lambda = c kappa_1^2
+    c = EI[0] * EI[1] * ratio / (EI[0] + EI[1]) * (1 / GJ[0] + 1 / GJ[1])
+    if transmission == 0.0:
+        lam_threshold = (np.pi / 2 / length) ** 2
+    else:
+        root = brentq(
+            lambda r: r * transmission * np.tan(r * length) - 1, 1e-9, np.pi / 2 / length - 1e-12
+        )
+        lam_threshold = root**2
+    kappa = np.sqrt(fraction * lam_threshold / c)
+    tubes = [
+        tube(
+            od=od,
+            id_=id_,
+            E=E,
+            nu=nu,
+            length=transmission + length,
+            precurvature=cj.Arc(curvature=k, start=transmission),
+        )
+        for (od, id_), k in zip(geometry, (kappa, ratio * kappa))
+    ]
+    translation = jnp.full((2,), -transmission)
+    return idealised_robot(tubes), translation, fraction * lam_threshold
