@@ -2,9 +2,11 @@
 
 `cannula --help` lists the commands; each has its own `--help`. The command runs JAX in
 float64 (it sets `jax_enable_x64` before building anything; the library itself never does).
-User errors (a bad robot file, an actuation that breaks a constraint, a malformed option)
-end with a one-paragraph message and exit status 1, never a traceback; a solve that finds no
-equilibrium exits with status 2.
+User errors end with a message and a non-zero exit status, never a traceback:
+
+- 1: a bad robot file or an actuation that breaks a constraint (`click.ClickException`);
+- 2: a malformed command line (click's usage errors);
+- 3: the solver found no equilibrium (`solve`), or the target was not reached (`ik`).
 """
 
 import contextlib
@@ -18,6 +20,8 @@ import click
 import numpy as np
 
 DEMO_PICTURE = "cannula_demo.png"
+#: Exit status when no equilibrium was found or an IK target was not reached.
+NOT_FOUND = 3
 
 
 # --------------------------------------------------------------------------------------
@@ -339,11 +343,13 @@ def solve(robot_file, rotation_deg, translation_mm, as_json, backbone, plot):
     """Solve for the shape of the robot in ROBOT.toml.
 
     Prints the tip position and frame, the base torques, the elastic energy and whether
-    the equilibrium is stable, e.g.
-    `cannula solve examples/test_robot.toml --translation-mm -120,-100,-80 --json`.
+    the equilibrium is stable. For example:
 
-    Exit status: 0 when an equilibrium was found, 1 for invalid input, 2 when the solver
-    found no equilibrium.
+    \b
+    cannula solve examples/test_robot.toml --translation-mm -120,-100,-80 --json
+
+    Exit status: 0 when an equilibrium was found, 1 for an invalid file or actuation,
+    2 for a malformed command line, 3 when the solver found no equilibrium.
     """
     from ._solve import solve as solve_
 
@@ -358,7 +364,7 @@ def solve(robot_file, rotation_deg, translation_mm, as_json, backbone, plot):
         _print_solution(record)
     if not record["converged"]:
         click.echo(f"Error: no equilibrium found: {record['result']}", err=True)
-        click.get_current_context().exit(2)
+        click.get_current_context().exit(NOT_FOUND)
     if plot:
         title = robot_file.name or pathlib.Path(robot_file.path).stem
         names = list(robot_file.tube_names)
@@ -396,6 +402,13 @@ def _fields(obj) -> dict:
 )
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
 @click.option(
+    "--method",
+    type=click.Choice(["sobol", "halton", "uniform"]),
+    default="sobol",
+    show_default=True,
+    help="How actuations are drawn (quasi-random or uniform random).",
+)
+@click.option(
     "--plot", type=click.Path(dir_okay=False, writable=True), help="Save a picture (PNG)."
 )
 @click.option(
@@ -405,7 +418,7 @@ def _fields(obj) -> dict:
     show_default=True,
     help="With --plot: a 3D scatter or a 2D density (x-z plane).",
 )
-def workspace(robot_file, samples, out, seed, plot, kind):
+def workspace(robot_file, samples, out, seed, method, plot, kind):
     """Sample the workspace of the robot in ROBOT.toml.
 
     Draws SAMPLES actuations within the translation constraints, solves them in batches
@@ -418,7 +431,7 @@ def workspace(robot_file, samples, out, seed, plot, kind):
         raise click.ClickException("this version of cannula_jax has no cj.workspace yet.")
     robot_file = _load(robot_file)
     with _user_errors("workspace"), _quiet_stability_warning():
-        result = cj.workspace(robot_file.robot, samples, seed=seed, progress=True)
+        result = cj.workspace(robot_file.robot, samples, seed=seed, method=method, progress=True)
     arrays = _fields(result)
     arrays["tube_names"] = np.asarray(robot_file.tube_names)
     np.savez(out, **arrays)
@@ -456,17 +469,31 @@ def workspace(robot_file, samples, out, seed, plot, kind):
     metavar="X,Y,Z",
     help="Target tip position, mm (world frame: z along the insertion axis).",
 )
+@click.option(
+    "--from-file",
+    is_flag=True,
+    help="Start from the file's [actuation] (default: the actuation of a seed table whose "
+    "tip is nearest the target).",
+)
+@click.option(
+    "--tolerance-mm",
+    type=click.FloatRange(min=0, min_open=True),
+    default=0.1,
+    show_default=True,
+    help="Position tolerance, mm.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @click.option(
     "--plot",
     type=click.Path(dir_okay=False, writable=True),
     help="Save a picture of the final shape (PNG).",
 )
-def ik(robot_file, target_mm, as_json, plot):
+def ik(robot_file, target_mm, from_file, tolerance_mm, as_json, plot):
     """Find an actuation that puts the tip of the robot in ROBOT.toml at a target.
 
-    Starts from the file's [actuation]. An unreachable target is not an error: the
-    command reports the closest point it reached and exits with status 2.
+    Damped least squares on the tip Jacobian, within the translation constraints, on
+    stable equilibria only. An unreachable target is not an error: the command reports
+    the closest point it found and exits with status 3.
     """
     import cannula_jax as cj
 
@@ -478,46 +505,32 @@ def ik(robot_file, target_mm, as_json, plot):
         )
     robot_file = _load(robot_file)
     target = 1e-3 * np.asarray(target_mm)
+    start = (robot_file.rotation, robot_file.translation) if from_file else None
     with _user_errors("inverse kinematics"), _quiet_stability_warning():
-        result = _call_ik(cj, robot_file, target)
+        result = cj.inverse_kinematics(
+            robot_file.robot, target, initial_actuation=start, tolerance=1e-3 * tolerance_mm
+        )
     record = _ik_record(robot_file, target, result)
     if as_json:
         _echo_json(record)
     else:
         _print_ik(record)
-    if plot and record.get("tip_position_mm") is not None:
-        from ._solve import solve as solve_
-
-        solution_rotation = np.deg2rad(record["rotation_deg"])
-        solution_translation = 1e-3 * np.asarray(record["translation_mm"])
-        with _quiet_stability_warning():
-            solution = solve_(
-                robot_file.robot, solution_rotation, solution_translation, throw=False
-            )
-        if bool(np.asarray(solution.converged)):
-            title = f"target ({', '.join(f'{v:g}' for v in target_mm)}) mm"
-            names = list(robot_file.tube_names)
-            _save_solution_picture(
-                robot_file.robot,
-                solution_rotation,
-                solution_translation,
-                solution,
-                names,
-                title,
-                plot,
-            )
-            if not as_json:
-                click.echo(f"picture saved to {plot}")
+    solution = getattr(result, "solution", None)
+    if plot and solution is not None and bool(np.asarray(solution.converged)):
+        title = f"target ({', '.join(f'{v:g}' for v in target_mm)}) mm"
+        _save_solution_picture(
+            robot_file.robot,
+            np.asarray(result.rotation),
+            np.asarray(result.translation),
+            solution,
+            list(robot_file.tube_names),
+            title,
+            plot,
+        )
+        if not as_json:
+            click.echo(f"picture saved to {plot}")
     if not record["success"]:
-        click.get_current_context().exit(2)
-
-
-def _call_ik(cj, robot_file, target):
-    return cj.inverse_kinematics(
-        robot_file.robot,
-        target,
-        initial_actuation=(robot_file.rotation, robot_file.translation),
-    )
+        click.get_current_context().exit(NOT_FOUND)
 
 
 def _ik_record(robot_file, target, result) -> dict:

@@ -189,7 +189,8 @@ def plot_workspace(workspace, ax=None, *, kind: str = "scatter", plane: str = "x
         a, b = ("xyz".index(c) for c in plane)
         points = tips[converged]
         bins = int(np.clip(np.sqrt(max(shown, 1)) / 2, 10, 200))
-        counts, xe, ye, image = ax.hist2d(points[:, a], points[:, b], bins=bins, cmap="viridis")
+        # cmin=1 leaves empty bins blank, so the reachable region's outline shows.
+        *_, image = ax.hist2d(points[:, a], points[:, b], bins=bins, cmap="viridis", cmin=1)
         ax.figure.colorbar(image, ax=ax, label="tips per bin")
         ax.set_xlabel(f"{plane[0]} (mm)")
         ax.set_ylabel(f"{plane[1]} (mm)")
