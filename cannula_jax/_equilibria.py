@@ -53,6 +53,11 @@ def _multistart(robot, rotation, translation, shifts, scales, integrator, rtol, 
     return jax.vmap(solve_from)(guesses)
 
 
+@eqx.filter_jit
+def _multistart_grid(robot, rotations, translations, *static):
+    return jax.vmap(lambda a, b: _multistart(robot, a, b, *static))(rotations, translations)
+
+
 def equilibria(
     robot: Robot,
     rotation: ArrayLike,
@@ -196,13 +201,17 @@ def snap_free(
         integrator = integrator.for_robot(robot)
     dtype = jnp.result_type(float)
     tol = _default_tolerance(dtype)
-    batch = eqx.filter_jit(
-        jax.vmap(
-            lambda a, b: _multistart(
-                robot, a, b, shifts, np.asarray(scales), integrator, tol, tol, int(max_steps)
-            )
-        )
-    )(jnp.asarray(rotations, dtype), jnp.asarray(trans, dtype))
+    batch = _multistart_grid(
+        robot,
+        jnp.asarray(rotations, dtype),
+        jnp.asarray(trans, dtype),
+        shifts,
+        np.asarray(scales, dtype=float),
+        integrator,
+        tol,
+        tol,
+        int(max_steps),
+    )
     converged = np.asarray(batch.converged)
     zeta = np.asarray(batch.base_twist_rate)
     energy = np.asarray(batch.energy)

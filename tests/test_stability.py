@@ -81,9 +81,11 @@ def test_margin_gradient_matches_closed_form():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", cj.NestingWarning)
             r = cj.Robot(tubes)
-        return cj.solve(r, PI_APART, translation).stability_margin
+        return cj.solve(r, PI_APART, translation, branch="nearest").stability_margin
 
-    grad = jax.grad(margin)(jnp.asarray(kappa))
+    # Forward mode (one tangent) compiles faster than reverse here; both go through the
+    # implicit adjoint of the root find.
+    grad = jax.jacfwd(margin)(jnp.asarray(kappa))
     root = np.sqrt(1.3)
     np.testing.assert_allclose(grad, -np.sin(root * kappa * 0.1) * root * 0.1, rtol=1e-6)
 
@@ -109,7 +111,8 @@ def test_reference_case_with_three_equilibria():
     # solve returns a stable one by default, and says so when asked for the nearest.
     default = cj.solve(robot, alpha, beta)
     assert bool(default.stable)
-    assert min(np.max(np.abs(default.tip_position - r["tip_position_m"])) for r in refs[:2]) < 1e-6
+    tip = np.asarray(default.tip_position)
+    assert min(np.max(np.abs(tip - r["tip_position_m"])) for r in refs[:2]) < 1e-6
     with pytest.warns(cj.UnstableEquilibriumWarning):
         nearest = cj.solve(robot, alpha, beta, branch="nearest")
     np.testing.assert_allclose(nearest.tip_position, refs[2]["tip_position_m"], atol=1e-6)
