@@ -19,6 +19,7 @@ from ._integrator import (
 )
 from ._plot import (
     plot_backbone as plot_backbone,
+    plot_sweep as plot_sweep,
     plot_twist as plot_twist,
     plot_workspace as plot_workspace,
 )

@@ -203,3 +203,61 @@ def plot_workspace(workspace, ax=None, *, kind: str = "scatter", plane: str = "x
 
 # --------------------------------------------------------------------------------------
 # Stability plots (`plot_sweep`, the S-curve) are added below by the stability issue.
+
+
+def plot_sweep(
+    sweep,
+    ax=None,
+    *,
+    tube: int = 1,
+    relative_to: int = 0,
+    degrees: bool = True,
+    label: str | None = None,
+    colour: str | None = None,
+    title=None,
+):
+    r"""The S-curve of a [`Sweep`][]: tip angle against base angle, with the snaps.
+
+    Plots $\psi_j(\ell_j) - \psi_k(\ell_k)$ (tube `tube` relative to tube `relative_to`, at
+    their tips) against $\alpha_j - \alpha_k$ along the path. Stable states are a solid line,
+    unstable ones (if the sweep could only find those) crosses, and each snap a dashed arrow
+    from the last state of the folded branch to the state the robot jumps to. Call it twice
+    on the same `ax` (a forward and a reversed sweep) to show the hysteresis loop.
+    """
+    n = np.asarray(sweep.rotation).shape[1]
+    for name, index in (("tube", tube), ("relative_to", relative_to)):
+        if not 0 <= index < n:
+            raise ValueError(f"plot_sweep: `{name}` must be a tube index in [0, {n}); got {index}.")
+    ax = _new_axes(ax, False, "plot_sweep")
+    scale = 180 / np.pi if degrees else 1.0
+    rotation, twist = np.asarray(sweep.rotation), np.asarray(sweep.tip_twist)
+    base = (rotation[:, tube] - rotation[:, relative_to]) * scale
+    tip = (twist[:, tube] - twist[:, relative_to]) * scale
+    stable = np.asarray(sweep.stable)
+    snapped = np.asarray(sweep.snapped)
+    colour = colour or _colour(tube)
+    # Break the line at snaps so that the jump is drawn as an arrow, not a segment.
+    pieces = np.split(np.arange(base.size), np.flatnonzero(snapped))
+    for k, piece in enumerate(pieces):
+        ok = piece[stable[piece]]
+        ax.plot(base[ok], tip[ok], "-", color=colour, label=label if k == 0 else None)
+        bad = piece[~stable[piece] & np.isfinite(tip[piece])]
+        if bad.size:
+            ax.plot(base[bad], tip[bad], "x", color=colour)
+    for j in np.flatnonzero(snapped):
+        ax.annotate(
+            "",
+            xy=(base[j], tip[j]),
+            xytext=(base[j - 1], tip[j - 1]),
+            arrowprops=dict(arrowstyle="->", linestyle="--", color=colour),
+        )
+    unit = "deg" if degrees else "rad"
+    ax.set_xlabel(f"base angle alpha_{tube + 1} - alpha_{relative_to + 1} ({unit})")
+    ax.set_ylabel(f"tip angle psi_{tube + 1} - psi_{relative_to + 1} at the tips ({unit})")
+    ax.grid(True, alpha=0.3)
+    if label is not None:
+        ax.legend()
+    if title is None:
+        title = f"{len(np.flatnonzero(snapped))} snap(s) along the path"
+    ax.set_title(title)
+    return ax
