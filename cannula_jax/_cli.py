@@ -22,6 +22,8 @@ import numpy as np
 DEMO_PICTURE = "cannula_demo.png"
 #: Exit status when no equilibrium was found or an IK target was not reached.
 NOT_FOUND = 3
+#: Fixed integrator steps per section the CLI uses at least (see `_integrator`).
+STEPS = 32
 
 
 # --------------------------------------------------------------------------------------
@@ -205,31 +207,19 @@ def _print_solution(record: dict) -> None:
     click.echo(f"elastic energy: {record['energy_J']:.6g} J")
 
 
-def _for_picture(robot, rotation, translation, solution):
-    """The same equilibrium with more saved points along the backbone, for a smooth picture.
+def _integrator(robot, steps: int):
+    """The CLI's integrator: at least `steps` fixed steps per section.
 
-    The default integrator saves only its steps (6 per section for the paper's robot);
-    re-solving with 32 steps per section from the solution itself takes one or two Newton
-    steps. The printed numbers always come from the default solve.
+    A single solve costs milliseconds whatever the step count, so the CLI spends them on
+    a smooth backbone (for the picture and `--backbone`) and a tighter result than the
+    library's default; compile time does not depend on the step count.
     """
     from ._integrator import FixedSteps
-    from ._solve import solve as solve_
 
-    steps = max(FixedSteps().for_robot(robot).steps, 32)
-    with _quiet_stability_warning():
-        fine = solve_(
-            robot,
-            rotation,
-            translation,
-            initial_guess=solution,
-            integrator=FixedSteps(steps=steps),
-            throw=False,
-        )
-    return fine if bool(np.asarray(fine.converged)) else solution
+    return FixedSteps(steps=max(FixedSteps().for_robot(robot).steps, steps))
 
 
-def _save_solution_picture(robot, rotation, translation, solution, names, title, path) -> None:
-    solution = _for_picture(robot, rotation, translation, solution)
+def _save_solution_picture(solution, names, title, path) -> None:
     _use_agg()
     import matplotlib.pyplot as plt
 
@@ -293,7 +283,7 @@ def demo(plot, no_plot):
     robot = examples.paper_robot()
     rotation = np.asarray(examples.PAPER_FIG3_ROTATION)
     with _quiet_stability_warning():
-        solution = solve(robot, rotation)
+        solution = solve(robot, rotation, integrator=_integrator(robot, STEPS))
     click.echo("Rucker & Webster (2009), Fig. 3: three quarter-circle tubes at 90, 60, -45 deg")
     click.echo(f"converged ({int(np.asarray(solution.num_steps))} Newton steps)")
     tip = 1e3 * np.asarray(solution.tip_position)
@@ -305,9 +295,7 @@ def demo(plot, no_plot):
         click.echo(f"{i + 1:>4}  {a:>14.1f}  {m:>17.4f}  {p:>6.2f}")
     click.echo(f"elastic energy: {float(np.asarray(solution.energy)):.6f} J")
     if not no_plot:
-        _save_solution_picture(
-            robot, rotation, None, solution, None, "Rucker & Webster (2009), Figs. 3 and 4", plot
-        )
+        _save_solution_picture(solution, None, "Rucker & Webster (2009), Figs. 3 and 4", plot)
         click.echo(f"picture saved to {plot}")
 
 
@@ -330,6 +318,13 @@ _ROBOT = click.argument(
     metavar="B1,B2,...",
     help="Translations beta_i <= 0, mm, innermost first (default: the file's [actuation]).",
 )
+@click.option(
+    "--steps",
+    type=click.IntRange(min=1),
+    default=STEPS,
+    show_default=True,
+    help="Integrator steps per section, at least (more: a smoother backbone).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @click.option(
     "--backbone", is_flag=True, help="With --json: also the backbone s, p(s) and psi_i(s)."
@@ -339,7 +334,7 @@ _ROBOT = click.argument(
     type=click.Path(dir_okay=False, writable=True),
     help="Save a picture (3D backbone and twist angles) to this PNG file.",
 )
-def solve(robot_file, rotation_deg, translation_mm, as_json, backbone, plot):
+def solve(robot_file, rotation_deg, translation_mm, steps, as_json, backbone, plot):
     """Solve for the shape of the robot in ROBOT.toml.
 
     Prints the tip position and frame, the base torques, the elastic energy and whether
@@ -356,8 +351,12 @@ def solve(robot_file, rotation_deg, translation_mm, as_json, backbone, plot):
     robot_file = _load(robot_file)
     rotation, translation = _actuation(robot_file, rotation_deg, translation_mm)
     with _user_errors("invalid actuation"), _quiet_stability_warning():
-        solution = solve_(robot_file.robot, rotation, translation, throw=False)
+        integrator = _integrator(robot_file.robot, steps)
+        solution = solve_(
+            robot_file.robot, rotation, translation, integrator=integrator, throw=False
+        )
     record = _solution_record(robot_file, rotation, translation, solution, backbone)
+    record["steps_per_section"] = integrator.steps
     if as_json:
         _echo_json(record)
     else:
@@ -368,9 +367,7 @@ def solve(robot_file, rotation_deg, translation_mm, as_json, backbone, plot):
     if plot:
         title = robot_file.name or pathlib.Path(robot_file.path).stem
         names = list(robot_file.tube_names)
-        _save_solution_picture(
-            robot_file.robot, rotation, translation, solution, names, title, plot
-        )
+        _save_solution_picture(solution, names, title, plot)
         if not as_json:
             click.echo(f"picture saved to {plot}")
 
@@ -518,15 +515,20 @@ def ik(robot_file, target_mm, from_file, tolerance_mm, as_json, plot):
     solution = getattr(result, "solution", None)
     if plot and solution is not None and bool(np.asarray(solution.converged)):
         title = f"target ({', '.join(f'{v:g}' for v in target_mm)}) mm"
-        _save_solution_picture(
-            robot_file.robot,
-            np.asarray(result.rotation),
-            np.asarray(result.translation),
-            solution,
-            list(robot_file.tube_names),
-            title,
-            plot,
-        )
+        from ._solve import solve as solve_
+
+        robot = robot_file.robot
+        with _quiet_stability_warning():  # the same equilibrium, on the CLI's finer grid
+            fine = solve_(
+                robot,
+                result.rotation,
+                result.translation,
+                initial_guess=solution,
+                integrator=_integrator(robot, STEPS),
+                throw=False,
+            )
+        picture = fine if bool(np.asarray(fine.converged)) else solution
+        _save_solution_picture(picture, list(robot_file.tube_names), title, plot)
         if not as_json:
             click.echo(f"picture saved to {plot}")
     if not record["success"]:
