@@ -12,11 +12,17 @@ from ._equilibria import (
     equilibria as equilibria,
     snap_free as snap_free,
 )
+from ._ik import (
+    IK_RESULTS as IK_RESULTS,
+    IKResult as IKResult,
+    inverse_kinematics as inverse_kinematics,
+)
 from ._integrator import (
     AbstractIntegrator as AbstractIntegrator,
     Adaptive as Adaptive,
     FixedSteps as FixedSteps,
 )
+from ._jacobian import tip_jacobian as tip_jacobian
 from ._plot import (
     plot_backbone as plot_backbone,
     plot_sweep as plot_sweep,
@@ -38,6 +44,11 @@ from ._robot_file import (
     load_robot as load_robot,
     robot_from_dict as robot_from_dict,
 )
+from ._sampling import (
+    actuation_from_unit as actuation_from_unit,
+    actuation_limits as actuation_limits,
+    sample_actuations as sample_actuations,
+)
 from ._solution import (
     RESULTS as RESULTS,
     ConvergenceError as ConvergenceError,
@@ -51,5 +62,6 @@ from ._stability import (
 )
 from ._sweep import Sweep as Sweep, sweep as sweep
 from ._tube import Tube as Tube
+from ._workspace import Workspace as Workspace, solve_many as solve_many, workspace as workspace
 
 __version__ = "0.1.0"

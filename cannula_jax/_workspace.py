@@ -1,0 +1,236 @@
+r"""Workspace sampling: many actuations, solved in chunks, sharded over devices.
+
+The actuations come from [`sample_actuations`][] (quasi-random, uniform over the valid
+set). They are solved `chunk_size` at a time by one compiled, `vmap`-ed [`solve`][] whose
+outputs are reduced to tip quantities, so memory stays bounded by one chunk whatever
+`n_samples` is.
+
+**Devices.** Each chunk is laid out along a one-axis mesh of `devices` with
+`jax.sharding.NamedSharding(mesh, PartitionSpec("batch"))` and the compiled function is
+partitioned by XLA (GSPMD): each device solves its slice, nothing is communicated (the
+solves are independent). The mesh axis is `AxisType.Auto`: explicit axes are not
+supported inside lineax's linear solves. The same code runs across hosts: after
+`jax.distributed.initialize()` on every process, `devices=jax.devices()` is the global
+device list, every process builds the same (deterministic) chunk, contributes the rows of
+its own devices (`jax.make_array_from_callback`) and receives the whole result
+(`multihost_utils.process_allgather`).
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
+
+from ._custom_types import Array, ArrayLike, Bool, Float, Int
+from ._integrator import AbstractIntegrator, FixedSteps
+from ._robot import Robot
+from ._sampling import sample_actuations
+from ._solve import solve
+
+
+class Workspace(eqx.Module):
+    """Sampled actuations and the tip poses they give.
+
+    **Attributes** (`N` samples, `n` tubes):
+
+    - `rotation`, `translation`: `(N, n)` the actuations, rad and m.
+    - `tip_position`: `(N, 3)` m, `tip_rotation`: `(N, 3, 3)`; NaN where not converged.
+    - `converged`: `(N,)` bool; `result`: `(N,)` int, the [`RESULTS`][] code of each solve.
+    - `stable`: `(N,)` bool ([`Solution`][]`.stable`); `stability_margin`: `(N,)`.
+    - `base_torque`: `(N, n)` N m; `energy`: `(N,)` J; `num_steps`: `(N,)` Newton steps.
+
+    `valid` (converged and stable) selects the points a real robot reaches; `save(path)`
+    writes every field to a NumPy `.npz` file.
+    """
+
+    rotation: Float[Array, "samples tubes"]
+    translation: Float[Array, "samples tubes"]
+    tip_position: Float[Array, "samples 3"]
+    tip_rotation: Float[Array, "samples 3 3"]
+    converged: Bool[Array, " samples"]
+    stable: Bool[Array, " samples"]
+    stability_margin: Float[Array, " samples"]
+    result: Int[Array, " samples"]
+    base_torque: Float[Array, "samples tubes"]
+    energy: Float[Array, " samples"]
+    num_steps: Int[Array, " samples"]
+
+    @property
+    def num_samples(self) -> int:
+        return int(self.rotation.shape[0])
+
+    @property
+    def valid(self) -> Bool[Array, " samples"]:
+        """Converged and stable."""
+        return self.converged & self.stable
+
+    def save(self, path) -> None:
+        """Write every field to an uncompressed `.npz` file."""
+        np.savez(path, **{k: np.asarray(v) for k, v in _fields(self).items()})
+
+
+def _fields(workspace: Workspace) -> dict:
+    names = [f for f in Workspace.__dataclass_fields__]
+    return {name: getattr(workspace, name) for name in names}
+
+
+def _tip_quantities(sol) -> dict:
+    return dict(
+        tip_position=sol.tip_position,
+        tip_rotation=sol.tip_rotation,
+        converged=sol.converged,
+        stable=sol.stable,
+        stability_margin=sol.stability_margin,
+        result=sol.result._value,
+        base_torque=sol.base_torque,
+        energy=sol.energy,
+        num_steps=sol.num_steps,
+    )
+
+
+@eqx.filter_jit
+def _solve_chunk(robot, rotation, translation, options: dict) -> dict:
+    # Only the tip quantities leave the compiled function, so the saved backbones of a
+    # chunk are never materialised as outputs.
+    one = lambda a, b: _tip_quantities(solve(robot, a, b, throw=False, **options))  # noqa: E731
+    return jax.vmap(one)(rotation, translation)
+
+
+def _mesh(devices) -> Mesh:
+    return Mesh(np.asarray(devices), ("batch",), axis_types=(AxisType.Auto,))
+
+
+def _put(array: np.ndarray, sharding: NamedSharding):
+    # Every process holds the whole chunk (it is deterministic); each supplies the rows of
+    # its own devices, which is also how a single process fills all of its devices.
+    return jax.make_array_from_callback(array.shape, sharding, lambda index: array[index])
+
+
+def _fetch(tree):
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        tree = multihost_utils.process_allgather(tree, tiled=True)
+    return jax.tree.map(np.asarray, tree)
+
+
+def solve_many(
+    robot: Robot,
+    rotation: ArrayLike,
+    translation: ArrayLike,
+    *,
+    chunk_size: int = 2048,
+    progress: bool = True,
+    devices=None,
+    integrator: AbstractIntegrator = FixedSteps(),
+    max_steps: int = 40,
+    **solve_options,
+) -> dict:
+    """Solve `(N, n)` actuations in chunks, sharded over `devices`; tip quantities as NumPy.
+
+    The workhorse of [`workspace`][], for actuations of your own.
+    """
+    rotation = np.asarray(rotation, dtype=np.float64)
+    translation = np.asarray(translation, dtype=np.float64)
+    if rotation.ndim != 2 or rotation.shape != translation.shape:
+        raise ValueError(
+            "solve_many: `rotation` and `translation` must both have shape (N, n); got "
+            f"{rotation.shape} and {translation.shape}."
+        )
+    if rotation.shape[1] != robot.num_tubes:
+        raise ValueError(
+            f"solve_many: the robot has {robot.num_tubes} tubes but the actuations have "
+            f"{rotation.shape[1]} columns."
+        )
+    devices = list(jax.devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("solve_many: `devices` is empty.")
+    per_device = max(1, -(-int(chunk_size) // len(devices)))
+    chunk = per_device * len(devices)
+    sharding = NamedSharding(_mesh(devices), PartitionSpec("batch"))
+    if isinstance(integrator, FixedSteps):
+        integrator = integrator.for_robot(robot)
+    options = dict(integrator=integrator, max_steps=int(max_steps), **solve_options)
+    dtype = jnp.result_type(float)
+    total = rotation.shape[0]
+    pieces = []
+    from tqdm.auto import tqdm
+
+    with tqdm(total=total, unit="solve", disable=not progress, desc="workspace") as bar:
+        for start in range(0, total, chunk):
+            a = rotation[start : start + chunk]
+            b = translation[start : start + chunk]
+            size = a.shape[0]
+            if size < chunk:
+                # Pad the last chunk with copies of its first row: one compiled shape.
+                a = np.concatenate([a, np.repeat(a[:1], chunk - size, axis=0)])
+                b = np.concatenate([b, np.repeat(b[:1], chunk - size, axis=0)])
+            out = _solve_chunk(
+                robot, _put(a.astype(dtype), sharding), _put(b.astype(dtype), sharding), options
+            )
+            out = _fetch(out)
+            pieces.append({k: v[:size] for k, v in out.items()})
+            bar.update(size)
+    return {k: np.concatenate([p[k] for p in pieces]) for k in pieces[0]}
+
+
+def workspace(
+    robot: Robot,
+    n_samples: int,
+    *,
+    seed: int = 0,
+    method: str = "sobol",
+    rotation_limits: ArrayLike | None = None,
+    translation_limits: ArrayLike | None = None,
+    chunk_size: int = 2048,
+    progress: bool = True,
+    devices=None,
+    integrator: AbstractIntegrator = FixedSteps(),
+    max_steps: int = 40,
+    **solve_options,
+) -> Workspace:
+    r"""Sample the workspace of `robot`: tip poses over the whole actuation space.
+
+    **Arguments:**
+
+    - `robot`: the [`Robot`][].
+    - `n_samples`: number of actuations.
+    - `seed`, `method` (`"sobol"`, `"halton"`, `"uniform"`), `rotation_limits`,
+      `translation_limits`: how the actuations are drawn, see [`sample_actuations`][]
+      (uniform over the valid actuations, quasi-random by default).
+    - `chunk_size`: actuations solved per compiled call (rounded up to a multiple of the
+      number of devices); memory grows with it, not with `n_samples`.
+    - `progress`: show a tqdm progress bar.
+    - `devices`: the devices to shard each chunk over; default `jax.devices()` (all of
+      them; across hosts after `jax.distributed.initialize()`, see the README).
+    - `integrator`, `max_steps`, `**solve_options`: passed to [`solve`][] (e.g.
+      `branch="nearest"` to skip the search for a stable branch).
+
+    **Returns:** a [`Workspace`][]. Elements whose solve failed are flagged
+    (`converged == False`, NaN tips), never dropped.
+    """
+    rotation, translation = sample_actuations(
+        robot,
+        n_samples,
+        seed=seed,
+        method=method,
+        rotation_limits=rotation_limits,
+        translation_limits=translation_limits,
+    )
+    out = solve_many(
+        robot,
+        rotation,
+        translation,
+        chunk_size=chunk_size,
+        progress=progress,
+        devices=devices,
+        integrator=integrator,
+        max_steps=max_steps,
+        **solve_options,
+    )
+    return Workspace(
+        rotation=jnp.asarray(rotation),
+        translation=jnp.asarray(translation),
+        **{k: jnp.asarray(v) for k, v in out.items()},
+    )
