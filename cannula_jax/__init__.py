@@ -7,6 +7,7 @@ translations. Units are SI; tubes are listed innermost first.
 """
 
 from . import examples as examples
+from ._batched import BatchSolution as BatchSolution, solve_batch as solve_batch
 from ._equilibria import (
     SnapCheck as SnapCheck,
     equilibria as equilibria,
