@@ -33,6 +33,8 @@ def test_reference_case(case):
     np.testing.assert_allclose(sol.tip_rotation, ref["tip_rotation_matrix"], atol=1e-5)
     np.testing.assert_allclose(sol.energy, ref["elastic_energy_J"], rtol=1e-5, atol=1e-9)
     np.testing.assert_allclose(sol.base_twist, ref["psi_at_s0_rad"], atol=1e-5)
+    # The default branch choice returns a stable equilibrium, and the reference agrees.
+    assert bool(sol.stable) and ref["stable"]
 
 
 def test_published_cpp_test_robot(test_robot):

@@ -141,7 +141,10 @@ def full_turn():
 
 
 def test_sweep_above_threshold_folds_and_snaps_once(full_turn):
-    robot, translation, _ = two_tube_near_threshold(1.3)
+    from scipy.integrate import solve_ivp
+    from scipy.optimize import minimize_scalar
+
+    robot, translation, lam = two_tube_near_threshold(1.3)
     result = cj.sweep(robot, full_turn, translation)
     assert bool(np.all(result.converged)) and bool(np.all(result.stable))
     (snap,) = result.snap_indices
@@ -153,6 +156,21 @@ def test_sweep_above_threshold_folds_and_snaps_once(full_turn):
     # The followed branch was about to fold: its margin had dropped well below the
     # margin at the start of the path.
     assert float(result.stability_margin[snap - 1]) < 0.5 * float(result.stability_margin[0])
+
+    # Independently (SciPy): equal tubes obey theta'' = lambda sin(theta) for theta = psi_2 -
+    # psi_1, with theta'(L) = 0. Integrating back from each tip angle must give the base angle,
+    # and the fold is the largest base angle on the lower branch.
+    def base_angle(tip_angle):
+        ode = lambda s, y: [y[1], lam * np.sin(y[0])]
+        back = solve_ivp(ode, (0.1, 0.0), [tip_angle, 0.0], rtol=1e-11, atol=1e-12)
+        return back.y[0, -1]
+
+    base = np.asarray([base_angle(t) for t in relative])
+    np.testing.assert_allclose(base, full_turn[:, 1], atol=1e-6)
+    fold = -minimize_scalar(
+        lambda t: -base_angle(t), bounds=(np.pi / 4, np.pi), method="bounded"
+    ).fun
+    assert full_turn[snap - 1, 1] <= fold < full_turn[snap, 1]
 
 
 def test_sweep_below_threshold_never_snaps(full_turn):
