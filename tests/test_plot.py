@@ -100,3 +100,22 @@ def test_plot_errors(staggered):
     ws = types.SimpleNamespace(tip_position=np.zeros((1, 3)), converged=np.ones(1, bool))
     with pytest.raises(ValueError, match='"scatter" or "density"'):
         cj.plot_workspace(ws, kind="hexbin")
+
+
+def test_plot_sweep_draws_the_s_curve_and_its_snap(tmp_path):
+    # A synthetic sweep (no solve): the tip angle lags the base angle, then jumps at k = 30.
+    alpha = np.linspace(0.0, 2 * np.pi, 61)
+    lag = np.where(np.arange(61) < 30, 0.5 * alpha, alpha + 0.3)
+    rotation = np.stack([np.zeros(61), alpha], axis=1)
+    tip_twist = np.stack([np.zeros(61), lag], axis=1)
+    snapped = np.zeros(61, bool)
+    snapped[30] = True
+    sweep = types.SimpleNamespace(
+        rotation=rotation, tip_twist=tip_twist, stable=np.ones(61, bool), snapped=snapped
+    )
+    ax = cj.plot_sweep(sweep)
+    assert_png(ax, tmp_path / "sweep.png")
+    before, after = ax.get_lines()[:2]  # the line is broken at the snap
+    assert_close("before the snap (deg)", before.get_ydata(), np.rad2deg(lag[:30]), atol=1e-12)
+    assert_close("after the snap (deg)", after.get_ydata(), np.rad2deg(lag[30:]), atol=1e-12)
+    assert len(ax.texts) == 1  # one arrow, the snap
