@@ -621,7 +621,7 @@ def solve_batch(
     chunk = -(-chunk // len(devices)) * len(devices)
     # Elements that need more Newton steps or another start are gathered into groups of a
     # fixed size (one compilation), padded by repetition.
-    bucket = int(max(8, min(chunk, -(-chunk // 8))))
+    bucket = chunk if chunk <= 256 else -(-chunk // 8)
     bucket = -(-bucket // len(devices)) * len(devices)
 
     runner = _Runner(robot, integrator, rtol, atol, int(newton_steps), int(max_steps), bucket)

@@ -1,0 +1,1 @@
+"""Benchmarks of cannula_jax against SciPy baselines: `python -m benchmarks --help`."""

@@ -1,0 +1,218 @@
+r"""What a Python user would write instead: the same equations in NumPy/SciPy.
+
+Both baselines solve the model of `cannula_jax/_vector_field.py` written from the README,
+independently of the package's code: for each tube the twist $\psi_i$ and the torsional
+moment $m_i$,
+
+$$\psi_i' = \tau_i + m_i/(G_iJ_i),\qquad m_i' = -E_iI_i\kappa_i\,u_{iy},\qquad
+\begin{bmatrix}u_{ix}\\u_{iy}\end{bmatrix} = R_z(-\psi_i)\,
+\frac{\sum_j E_jI_j\kappa_j(\cos\psi_j, \sin\psi_j)}{\sum_j E_jI_j},$$
+
+sums over the tubes present at $s$, with $\psi_i(0) = \alpha_i - \beta_i\zeta_i +
+\int\tau_i$ over the transmission, $\zeta_i = m_i(0)/G_iJ_i$, free ends $m_i(\ell_i) =
+0$, and the backbone $R' = R\hat u_1$, $p' = Re_3$, $R(0) = R_z(\psi_1(0))$.
+
+- `shooting`: `scipy.integrate.solve_ivp` (DOP853) section by section and
+  `scipy.optimize.root` (hybr) on the $n$ base twist rates, from the torsionally rigid
+  first-order guess.
+- `collocation`: `scipy.integrate.solve_bvp` on $(\psi, m, p, R)$ over $[0, \ell]$; a tube
+  that has ended is frozen there, so its free-end condition can be imposed at $\ell$.
+"""
+
+import numpy as np
+import scipy.integrate
+import scipy.optimize
+
+
+class Model:
+    """NumPy description of a robot at one translation (piecewise-constant precurvature)."""
+
+    def __init__(self, robot, translation):
+        self.n = robot.num_tubes
+        self.EI = np.array([float(t.bending_stiffness) for t in robot.tubes])
+        self.GJ = np.array([float(t.torsional_stiffness) for t in robot.tubes])
+        self.beta = np.asarray(translation, float)
+        self.lengths = np.array([float(t.length) for t in robot.tubes])
+        self.tips = self.beta + self.lengths
+        self.end = self.tips[0]
+        self.pieces = []
+        for t in robot.tubes:
+            p = t.precurvature
+            if not p.is_piecewise_constant:
+                raise ValueError("the SciPy baselines support piecewise-constant precurvature")
+            self.pieces.append(
+                (
+                    np.asarray(p.starts, float),
+                    np.asarray(p.curvatures, float),
+                    np.asarray(p.torsions, float),
+                )
+            )
+        cuts = [0.0, *self.tips]
+        for i, (starts, _, _) in enumerate(self.pieces):
+            cuts += list(self.beta[i] + starts)
+        cuts = np.unique(np.clip(cuts, 0.0, self.end))
+        self.cuts = cuts
+
+    def precurvature(self, s):
+        """(present, kappa, tau) of every tube at arc length s (a section's interior)."""
+        present = s < self.tips
+        kappa = np.zeros(self.n)
+        tau = np.zeros(self.n)
+        for i, (starts, curvatures, torsions) in enumerate(self.pieces):
+            sigma = s - self.beta[i]
+            k = np.searchsorted(starts, sigma, side="right") - 1
+            if k >= 0:
+                kappa[i], tau[i] = curvatures[k], torsions[k]
+        return present, kappa, tau
+
+    def builtin_twist(self):
+        out = np.zeros(self.n)
+        for i, (starts, _, torsions) in enumerate(self.pieces):
+            ends = np.append(starts[1:], np.inf)
+            out[i] = np.sum(torsions * np.clip(np.minimum(-self.beta[i], ends) - starts, 0, None))
+        return out
+
+    def psi0(self, alpha, zeta):
+        return alpha - self.beta * zeta + self.builtin_twist()
+
+    def rates(self, psi, m, present, kappa, tau, rigid=False):
+        EI = self.EI * present
+        total = EI.sum()
+        mx = np.sum(EI * kappa * np.cos(psi)) / total
+        my = np.sum(EI * kappa * np.sin(psi)) / total
+        ux = np.cos(psi) * mx + np.sin(psi) * my
+        uy = -np.sin(psi) * mx + np.cos(psi) * my
+        dpsi = present * (tau if rigid else tau + m / self.GJ)
+        dm = -EI * kappa * uy
+        return dpsi, dm, ux, uy
+
+    def full_rhs(self, s, y, present, kappa, tau):
+        n = self.n
+        psi, m = y[:n], y[n : 2 * n]
+        R = y[2 * n + 3 :].reshape(3, 3)
+        dpsi, dm, ux, uy = self.rates(psi, m, present, kappa, tau)
+        u = np.array([ux[0], uy[0], tau[0] + m[0] / self.GJ[0]])
+        hat = np.array([[0, -u[2], u[1]], [u[2], 0, -u[0]], [-u[1], u[0], 0]])
+        return np.concatenate([dpsi, dm, R[:, 2], (R @ hat).ravel()])
+
+
+def _rz(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _integrate(model, y0, rhs, tol):
+    y = y0
+    for lo, up in zip(model.cuts[:-1], model.cuts[1:]):
+        if up - lo <= 0:
+            continue
+        present, kappa, tau = model.precurvature(0.5 * (lo + up))
+        out = scipy.integrate.solve_ivp(
+            lambda s, y: rhs(s, y, present, kappa, tau),
+            (lo, up),
+            y,
+            method="DOP853",
+            rtol=tol,
+            atol=tol,
+        )
+        y = out.y[:, -1]
+    return y
+
+
+def shooting(robot, rotation, translation, tol=1e-10):
+    """Tip position (3,), base torques (n,) and success, by solve_ivp + root."""
+    model = Model(robot, translation)
+    n = model.n
+    alpha = np.asarray(rotation, float)
+
+    def shoot_rhs(rigid):
+        def rhs(s, y, present, kappa, tau):
+            dpsi, dm, _, _ = model.rates(y[:n], y[n:], present, kappa, tau, rigid)
+            return np.concatenate([dpsi, dm])
+
+        return rhs
+
+    psi = model.psi0(alpha, np.zeros(n))
+    end = _integrate(model, np.concatenate([psi, np.zeros(n)]), shoot_rhs(True), tol)
+    guess = -end[n:] / model.GJ
+
+    def residual(zeta):
+        y0 = np.concatenate([model.psi0(alpha, zeta), model.GJ * zeta])
+        return _integrate(model, y0, shoot_rhs(False), tol)[n:] / model.GJ
+
+    root = scipy.optimize.root(residual, guess, method="hybr", tol=1e-12)
+    zeta = root.x
+    psi0 = model.psi0(alpha, zeta)
+    y0 = np.concatenate([psi0, model.GJ * zeta, np.zeros(3), _rz(psi0[0]).ravel()])
+    end = _integrate(model, y0, model.full_rhs, tol)
+    ok = bool(root.success) and np.max(np.abs(end[n : 2 * n] / model.GJ)) < 1e-6
+    return end[2 * n : 2 * n + 3], model.GJ * zeta, ok
+
+
+def collocation(robot, rotation, translation, tol=1e-8, nodes=41):
+    """Tip position (3,), base torques (n,) and success, by solve_bvp.
+
+    The coefficients jump at tube tips and precurvature breakpoints, which collocation does
+    not resolve; so, as one does with solve_bvp, every section gets its own copy of the
+    state on t in [0, 1], joined by continuity conditions (a multi-point problem written
+    as a two-point one).
+    """
+    model = Model(robot, translation)
+    n = model.n
+    D = 2 * n + 12
+    alpha = np.asarray(rotation, float)
+    sections = [
+        (lo, up, *model.precurvature(0.5 * (lo + up)))
+        for lo, up in zip(model.cuts[:-1], model.cuts[1:])
+        if up > lo
+    ]
+    S = len(sections)
+    EI, GJ = model.EI[:, None], model.GJ[:, None]
+
+    def field(y, lo, up, present, kappa, tau):
+        psi, m = y[:n], y[n : 2 * n]
+        R = y[2 * n + 3 :].reshape(3, 3, -1)
+        w = EI * present[:, None]
+        mx = np.sum(w * kappa[:, None] * np.cos(psi), 0) / np.sum(w, 0)
+        my = np.sum(w * kappa[:, None] * np.sin(psi), 0) / np.sum(w, 0)
+        uy = -np.sin(psi) * mx + np.cos(psi) * my
+        ux0 = np.cos(psi[0]) * mx + np.sin(psi[0]) * my
+        u = np.stack([ux0, uy[0], tau[0] + m[0] / model.GJ[0]])
+        zero = np.zeros_like(u[0])
+        hat = np.array([[zero, -u[2], u[1]], [u[2], zero, -u[0]], [-u[1], u[0], zero]])
+        dR = np.einsum("ikm,kjm->ijm", R, hat).reshape(9, -1)
+        dy = np.concatenate(
+            [present[:, None] * (tau[:, None] + m / GJ), -w * kappa[:, None] * uy, R[:, 2], dR]
+        )
+        return (up - lo) * dy
+
+    def rhs(t, y):
+        return np.concatenate(
+            [field(y[k * D : (k + 1) * D], *sec) for k, sec in enumerate(sections)]
+        )
+
+    def bc(ya, yb):
+        first, last = ya[:D], yb[(S - 1) * D :]
+        zeta = first[n : 2 * n] / model.GJ
+        psi0 = model.psi0(alpha, zeta)
+        joins = [ya[(k + 1) * D : (k + 2) * D] - yb[k * D : (k + 1) * D] for k in range(S - 1)]
+        return np.concatenate(
+            [
+                first[:n] - psi0,
+                first[2 * n : 2 * n + 3],
+                first[2 * n + 3 :] - _rz(psi0[0]).ravel(),
+                *joins,
+                last[n : 2 * n] / model.GJ,
+            ]
+        )
+
+    # Guess: the straight, untwisted robot.
+    t = np.linspace(0.0, 1.0, nodes)
+    guess = np.zeros((S * D, t.size))
+    for k, (lo, up, *_) in enumerate(sections):
+        guess[k * D : k * D + n] = alpha[:, None]
+        guess[k * D + 2 * n + 2] = lo + t * (up - lo)
+        guess[k * D + 2 * n + 3 : (k + 1) * D] = _rz(alpha[0]).ravel()[:, None]
+    out = scipy.integrate.solve_bvp(rhs, bc, t, guess, tol=tol, max_nodes=20000)
+    tip = out.sol(1.0)[(S - 1) * D + 2 * n : (S - 1) * D + 2 * n + 3]
+    return tip, out.sol(0.0)[n : 2 * n], bool(out.success)

@@ -1,0 +1,157 @@
+"""cannula_jax against SciPy, side by side in one process.
+
+    python -m benchmarks [--size tiny|full] [--device cpu|gpu] [--cpu-devices N]
+                         [--float32] [--out results.json] [--plot work_precision.png]
+
+For each case (the paper's Fig. 3 robot; the 3-tube test robot with staggered tubes and
+random translations; a 4-tube robot with a helical inner tube) and random actuations from a
+fixed seed, it measures: compile time (`lower().compile()`), single-solve latency (median
+and p10, blocking on the outputs), batched throughput of `jax.vmap(cj.solve)` and of
+`cj.solve_batch` at each batch size, tip-Jacobian time against solve time, peak memory,
+tip error against a tight `cj.Adaptive` reference, fraction converged and stable, and the
+SciPy shooting (solve_ivp DOP853 + root) and solve_bvp baselines of `benchmarks/baselines.py`
+on the same equations, checking that they agree with us. It prints a table, writes every
+figure to a JSON file and draws a work-precision plot (tip error against time per solve
+for the integrator and step choices).
+
+`--device gpu` needs nothing else: the same code runs on CUDA (JAX's `cuda` platform).
+"""
+
+import argparse
+import json
+import os
+import platform
+import resource
+import sys
+import time
+import warnings
+
+SIZES = {
+    # cases, batch sizes, single-call repeats, SciPy configs, reference configs,
+    # work-precision batch and choices
+    "tiny": dict(
+        cases=("paper",),
+        batches=(64,),
+        vmap_batch=64,
+        repeats=20,
+        scipy=2,
+        reference=4,
+        wp_batch=64,
+        wp=(("Tsit5", 3), ("Tsit5", None)),
+    ),
+    "small": dict(
+        cases=("paper", "staggered", "helical"),
+        batches=(1000, 10000),
+        vmap_batch=1000,
+        repeats=50,
+        scipy=5,
+        reference=16,
+        wp_batch=512,
+        wp=(("Tsit5", 2), ("Tsit5", 3), ("Tsit5", 4), ("Tsit5", None), ("Bosh3", 4), ("Bosh3", 8)),
+    ),
+    "full": dict(
+        cases=("paper", "staggered", "helical"),
+        batches=(1000, 10000, 100000),
+        vmap_batch=1000,
+        repeats=200,
+        scipy=10,
+        reference=32,
+        wp_batch=2048,
+        wp=(
+            ("Tsit5", 2),
+            ("Tsit5", 3),
+            ("Tsit5", 4),
+            ("Tsit5", None),
+            ("Tsit5", 12),
+            ("Bosh3", 4),
+            ("Bosh3", 8),
+            ("Bosh3", 16),
+            ("Dopri5", 3),
+            ("Dopri5", 6),
+        ),
+    ),
+}
+
+
+def parse():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--size", choices=sorted(SIZES), default="full")
+    parser.add_argument("--device", choices=("cpu", "gpu"), default="cpu")
+    parser.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=1,
+        help="split the host CPU into N JAX devices (solve_batch shards over them)",
+    )
+    parser.add_argument("--float32", action="store_true")
+    parser.add_argument("--out", default="benchmark_results.json")
+    parser.add_argument("--plot", default="work_precision.png")
+    parser.add_argument("--seed", type=int, default=0)
+    return parser.parse_args()
+
+
+def main():
+    args = parse()
+    # Platform choices must be made before JAX initialises its backends.
+    os.environ["JAX_PLATFORMS"] = "cuda" if args.device == "gpu" else "cpu"
+    if args.device == "cpu" and args.cpu_devices > 1:
+        flag = f"--xla_force_host_platform_device_count={args.cpu_devices}"
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+    import jax
+
+    jax.config.update("jax_enable_x64", not args.float32)
+    from benchmarks import suite
+
+    size = SIZES[args.size]
+    report = suite.run(args, size)
+    with open(args.out, "w") as f:
+        json.dump(report, f, indent=1, default=float)
+    print(f"\nwrote {args.out} and {args.plot}")
+
+
+def machine() -> dict:
+    import jax
+
+    info = dict(
+        platform=platform.platform(),
+        processor=platform.processor() or platform.machine(),
+        cpu_count=os.cpu_count(),
+        python=sys.version.split()[0],
+        devices=[str(d) for d in jax.devices()],
+        device_kind=jax.devices()[0].device_kind,
+        load_average=os.getloadavg(),
+    )
+    versions = {}
+    for name in ("jax", "jaxlib", "diffrax", "optimistix", "equinox", "lineax", "numpy", "scipy"):
+        try:
+            versions[name] = __import__(name).__version__
+        except Exception:  # noqa: BLE001 (an optional package may be missing)
+            versions[name] = None
+    info["versions"] = versions
+    return info
+
+
+def peak_rss_mb() -> float:
+    # ru_maxrss is in kB on Linux (bytes on macOS).
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / (1024 if sys.platform != "darwin" else 1024**2)
+
+
+def timed(f, *args, repeats=1):
+    """Median and p10 wall time of `f(*args)`, blocking on its outputs."""
+    import jax
+
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        times.append(time.perf_counter() - t0)
+    import numpy as np
+
+    return float(np.median(times)), float(np.percentile(times, 10))
+
+
+warnings.simplefilter("ignore", DeprecationWarning)
+
+if __name__ == "__main__":
+    main()

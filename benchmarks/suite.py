@@ -1,0 +1,425 @@
+"""The measurements of `python -m benchmarks` (see `run.py`)."""
+
+import time
+import warnings
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import cannula_jax as cj
+from benchmarks import baselines
+from benchmarks.run import machine, peak_rss_mb, timed
+from cannula_jax._robot import actuation_violations
+
+
+def helical_robot() -> cj.Robot:
+    """4 tubes, innermost a helix: OD/ID 0.70/0.55, 0.95/0.80, 1.30/1.10, 1.70/1.45 mm."""
+    spec = [
+        (0.70e-3, 0.55e-3, 0.26, cj.Helix(curvature=12.0, torsion=4.0, start=0.18)),
+        (0.95e-3, 0.80e-3, 0.20, cj.Arc(curvature=10.0, start=0.14)),
+        (1.30e-3, 1.10e-3, 0.15, cj.Arc(curvature=6.0, start=0.11)),
+        (1.70e-3, 1.45e-3, 0.10, cj.Arc(curvature=4.0, start=0.07)),
+    ]
+    return cj.Robot(
+        [
+            cj.Tube(
+                outer_diameter=od,
+                inner_diameter=id_,
+                youngs_modulus=60e9,
+                poisson_ratio=0.33,
+                length=length,
+                precurvature=prec,
+            )
+            for od, id_, length, prec in spec
+        ]
+    )
+
+
+def cases():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", cj.NestingWarning)
+        return {
+            "paper": (
+                "paper Fig. 3 (3 tubes, overlapping)",
+                cj.examples.paper_robot(),
+                np.zeros(3),
+                0.0,
+                cj.examples.PAPER_FIG3_ROTATION,
+            ),
+            "staggered": (
+                "3-tube test robot, staggered",
+                cj.examples.three_tube_test_robot(),
+                cj.examples.TEST_ROBOT_TRANSLATION,
+                0.02,
+                np.zeros(3),
+            ),
+            "helical": (
+                "4 tubes, helical inner",
+                helical_robot(),
+                np.array([-0.10, -0.08, -0.06, -0.04]),
+                0.015,
+                np.zeros(4),
+            ),
+        }
+
+
+def actuations(robot, base_translation, spread, count, seed):
+    """Random rotations in [-pi, pi) and translations within `spread` of the base ones,
+    redrawn until they satisfy the constraints."""
+    rng = np.random.default_rng(seed)
+    n = robot.num_tubes
+    rotations = rng.uniform(-np.pi, np.pi, (count, n))
+    translations = np.tile(base_translation, (count, 1))
+    if spread:
+        todo = np.arange(count)
+        while todo.size:
+            translations[todo] = base_translation + rng.uniform(-spread, spread, (todo.size, n))
+            translations = np.minimum(translations, 0.0)
+            todo = np.array(
+                [k for k in todo if actuation_violations(robot, rotations[k], translations[k])],
+                dtype=int,
+            )
+    return rotations, translations
+
+
+def run(args, size):
+    dtype = jnp.result_type(float)
+    report = dict(
+        machine=machine(),
+        size=args.size,
+        dtype=str(dtype),
+        seed=args.seed,
+        date=time.strftime("%Y-%m-%d %H:%M"),
+        sizes=size,
+        cases={},
+    )
+    print(f"cannula_jax benchmarks: {report['machine']['devices']}, {dtype}, size {args.size}")
+    wp_data = {}
+    for key in size["cases"]:
+        title, robot, base_translation, spread, fixed_rotation = cases()[key]
+        print(f"\n== {title} ==", flush=True)
+        res = case(robot, base_translation, spread, fixed_rotation, size, args.seed)
+        res["title"] = title
+        report["cases"][key] = res
+        table(res)
+        if key == ("staggered" if "staggered" in size["cases"] else size["cases"][0]):
+            wp_data = work_precision(robot, base_translation, spread, size, args.seed)
+            report["work_precision"] = dict(case=key, points=wp_data)
+    plot(wp_data, args.plot)
+    report["peak_rss_mb"] = peak_rss_mb()
+    return report
+
+
+def case(robot, base_translation, spread, fixed_rotation, size, seed):
+    out = {}
+    fixed_translation = jnp.asarray(base_translation)
+    a0 = jnp.asarray(fixed_rotation)
+
+    # --- single solve: compile and latency -------------------------------------------
+    single = jax.jit(lambda a, b: cj.solve(robot, a, b, throw=False))
+    t0 = time.perf_counter()
+    compiled = single.lower(a0, fixed_translation).compile()
+    out["compile_solve_s"] = time.perf_counter() - t0
+    jax.block_until_ready(compiled(a0, fixed_translation))
+    out["single_ms"], out["single_p10_ms"] = (
+        1e3 * t for t in timed(compiled, a0, fixed_translation, repeats=size["repeats"])
+    )
+    sol = compiled(a0, fixed_translation)
+    out["single_tip_mm"] = (1e3 * np.asarray(sol.tip_position)).tolist()
+
+    # --- tip Jacobian ------------------------------------------------------------------
+    if hasattr(cj, "tip_jacobian"):
+        jac = jax.jit(lambda a, b: cj.tip_jacobian(robot, a, b))
+        out["jacobian_method"] = "cj.tip_jacobian (6 x 2n, implicit, forward mode)"
+    else:
+        jac = jax.jit(jax.jacfwd(lambda a, b: cj.solve(robot, a, b).tip_position, (0, 1)))
+        out["jacobian_method"] = "jax.jacfwd of solve(...).tip_position"
+    t0 = time.perf_counter()
+    jac_compiled = jac.lower(a0, fixed_translation).compile()
+    out["compile_jacobian_s"] = time.perf_counter() - t0
+    jax.block_until_ready(jac_compiled(a0, fixed_translation))
+    out["jacobian_ms"], _ = (
+        1e3 * t for t in timed(jac_compiled, a0, fixed_translation, repeats=size["repeats"])
+    )
+    out["jacobian_over_solve"] = out["jacobian_ms"] / out["single_ms"]
+
+    # --- batched ----------------------------------------------------------------------
+    biggest = max(size["batches"])
+    rotations, translations = actuations(robot, base_translation, spread, biggest, seed)
+    m = size["vmap_batch"]
+    vm = jax.jit(jax.vmap(lambda a, b: cj.solve(robot, a, b, throw=False)))
+    t0 = time.perf_counter()
+    vm_compiled = vm.lower(jnp.asarray(rotations[:m]), jnp.asarray(translations[:m])).compile()
+    out["compile_vmap_s"] = time.perf_counter() - t0
+    vm_sol = jax.block_until_ready(
+        vm_compiled(jnp.asarray(rotations[:m]), jnp.asarray(translations[:m]))
+    )
+    t, _ = timed(vm_compiled, jnp.asarray(rotations[:m]), jnp.asarray(translations[:m]))
+    out["vmap_solve"] = dict(
+        batch=m,
+        per_s=m / t,
+        converged=float(np.mean(vm_sol.converged)),
+        stable=float(np.mean(vm_sol.stable)),
+    )
+
+    out["solve_batch"] = []
+    batch_result = None
+    for count in size["batches"]:
+        a, b = rotations[:count], translations[:count]
+        t0 = time.perf_counter()
+        result = jax.block_until_ready(cj.solve_batch(robot, a, b))
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        result = jax.block_until_ready(cj.solve_batch(robot, a, b))
+        t = time.perf_counter() - t0
+        row = dict(
+            batch=count,
+            per_s=count / t,
+            first_call_s=first,
+            converged=float(np.mean(result.converged)),
+            stable=float(np.mean(result.stable)),
+            retried=float(np.mean(np.asarray(result.start) > 0)),
+            newton_steps_median=float(np.median(result.num_steps)),
+            peak_rss_mb=peak_rss_mb(),
+        )
+        stats = _device_memory()
+        if stats is not None:
+            row["device_peak_mb"] = stats
+        out["solve_batch"].append(row)
+        print(
+            f"  solve_batch {count:>6}: {row['per_s']:9.0f} /s  (first call {first:.1f} s)",
+            flush=True,
+        )
+        batch_result = result
+    # same answers as vmap(solve) on the common prefix
+    k = m if m <= biggest else biggest
+    both = np.asarray(vm_sol.converged[:k]) & np.asarray(batch_result.converged[:k])
+    out["solve_batch_vs_vmap_max_tip_diff_m"] = float(
+        np.max(
+            np.abs(
+                np.asarray(vm_sol.tip_position)[:k][both]
+                - np.asarray(batch_result.tip_position)[:k][both]
+            ),
+            initial=0.0,
+        )
+    )
+    out["solve_batch_vs_vmap_same_converged"] = float(
+        np.mean(np.asarray(vm_sol.converged[:k]) == np.asarray(batch_result.converged[:k]))
+    )
+
+    # --- accuracy against the tight reference (same branch: warm start from ours) --------
+    r = size["reference"]
+    tight = jax.jit(
+        lambda a, b, g: cj.solve(
+            robot, a, b, initial_guess=g, throw=False, integrator=cj.Adaptive(), branch="nearest"
+        )
+    )
+    errors = []
+    for i in range(r):
+        if not bool(batch_result.converged[i]):
+            continue
+        ref = tight(
+            jnp.asarray(rotations[i]), jnp.asarray(translations[i]), batch_result.base_twist_rate[i]
+        )
+        if bool(ref.converged):
+            errors.append(float(jnp.max(jnp.abs(ref.tip_position - batch_result.tip_position[i]))))
+    out["tip_error_vs_adaptive_m"] = dict(
+        max=max(errors, default=np.nan),
+        median=float(np.median(errors)) if errors else np.nan,
+        count=len(errors),
+    )
+
+    # --- SciPy baselines on the same configurations ----------------------------------------
+    s = size["scipy"]
+    for name, method in (
+        ("scipy_shooting", baselines.shooting),
+        ("scipy_solve_bvp", baselines.collocation),
+    ):
+        times, diffs, agree = [], [], 0
+        for i in range(s):
+            a_i = fixed_rotation if i == 0 else rotations[i]
+            b_i = np.asarray(base_translation) if i == 0 else translations[i]
+            t0 = time.perf_counter()
+            tip, torque, ok = method(robot, a_i, b_i)
+            times.append(time.perf_counter() - t0)
+            ours = (
+                np.asarray(sol.tip_position) if i == 0 else np.asarray(batch_result.tip_position[i])
+            )
+            if ok and np.all(np.isfinite(ours)):
+                d = float(np.max(np.abs(tip - ours)))
+                diffs.append(d)
+                agree += d < 1e-6
+        out[name] = dict(
+            median_ms=1e3 * float(np.median(times)),
+            configs=s,
+            agree_within_1um=agree,
+            max_tip_diff_m=max(diffs, default=np.nan),
+        )
+    best = max(row["per_s"] for row in out["solve_batch"])
+    out["ratio_batch_vs_scipy_shooting"] = best * out["scipy_shooting"]["median_ms"] / 1e3
+    out["ratio_single_vs_scipy_shooting"] = out["scipy_shooting"]["median_ms"] / out["single_ms"]
+    return out
+
+
+def _device_memory():
+    try:
+        stats = jax.devices()[0].memory_stats()
+    except Exception:  # noqa: BLE001 (CPU devices have none)
+        return None
+    if not stats or "peak_bytes_in_use" not in stats:
+        return None
+    return stats["peak_bytes_in_use"] / 2**20
+
+
+SOLVERS = {"Tsit5": diffrax.Tsit5(), "Bosh3": diffrax.Bosh3(), "Dopri5": diffrax.Dopri5()}
+
+
+def work_precision(robot, base_translation, spread, size, seed):
+    count = size["wp_batch"]
+    rotations, translations = actuations(robot, base_translation, spread, count, seed + 1)
+    r = min(size["reference"], count)
+    tight = jax.jit(
+        lambda a, b, g: cj.solve(
+            robot, a, b, initial_guess=g, throw=False, integrator=cj.Adaptive(), branch="nearest"
+        )
+    )
+    points, reference = [], {}
+    print("  work-precision:", flush=True)
+    for name, steps in size["wp"]:
+        integrator = cj.FixedSteps(solver=SOLVERS[name], steps=steps).for_robot(robot)
+        call = lambda: cj.solve_batch(
+            robot,
+            rotations,
+            translations,  # noqa: E731
+            integrator=integrator,
+            branch="nearest",
+        )
+        result = jax.block_until_ready(call())
+        t0 = time.perf_counter()
+        result = jax.block_until_ready(call())
+        t = (time.perf_counter() - t0) / count
+        errors = []
+        for i in range(r):
+            if not bool(result.converged[i]):
+                continue
+            if i not in reference:
+                ref = tight(
+                    jnp.asarray(rotations[i]),
+                    jnp.asarray(translations[i]),
+                    result.base_twist_rate[i],
+                )
+                reference[i] = np.asarray(ref.tip_position) if bool(ref.converged) else None
+            if reference[i] is not None:
+                errors.append(
+                    float(np.max(np.abs(reference[i] - np.asarray(result.tip_position[i]))))
+                )
+        label = f"{name}, {integrator.steps} steps/section" + (
+            " (default)" if steps is None else ""
+        )
+        point = dict(
+            label=label,
+            solver=name,
+            steps=integrator.steps,
+            us_per_solve=1e6 * t,
+            max_tip_error_m=max(errors, default=np.nan),
+            converged=float(np.mean(result.converged)),
+        )
+        points.append(point)
+        print(
+            f"    {label:<32} {point['us_per_solve']:8.1f} us/solve, "
+            f"tip error {point['max_tip_error_m']:.2e} m",
+            flush=True,
+        )
+    return points
+
+
+def table(res):
+    sb = res["solve_batch"]
+    rows = [
+        (
+            "compile solve / jacobian / vmap(solve)",
+            f"{res['compile_solve_s']:.1f} / {res['compile_jacobian_s']:.1f} / "
+            f"{res['compile_vmap_s']:.1f} s",
+        ),
+        ("single solve, median (p10)", f"{res['single_ms']:.3f} ({res['single_p10_ms']:.3f}) ms"),
+        (
+            "tip Jacobian / solve",
+            f"{res['jacobian_ms']:.3f} ms = {res['jacobian_over_solve']:.2f}x",
+        ),
+        (
+            f"vmap(solve), {res['vmap_solve']['batch']}",
+            f"{res['vmap_solve']['per_s']:.0f} /s, converged {res['vmap_solve']['converged']:.3f}",
+        ),
+    ]
+    for row in sb:
+        rows.append(
+            (
+                f"solve_batch, {row['batch']}",
+                f"{row['per_s']:.0f} /s, converged {row['converged']:.3f}, stable "
+                f"{row['stable']:.3f}, retried {row['retried']:.3f}, RSS "
+                f"{row['peak_rss_mb']:.0f} MB",
+            )
+        )
+    rows += [
+        (
+            "solve_batch vs vmap(solve): max tip diff",
+            f"{res['solve_batch_vs_vmap_max_tip_diff_m']:.1e} m",
+        ),
+        (
+            "tip error vs Adaptive (max, median)",
+            f"{res['tip_error_vs_adaptive_m']['max']:.1e}, "
+            f"{res['tip_error_vs_adaptive_m']['median']:.1e} m",
+        ),
+    ]
+    for name in ("scipy_shooting", "scipy_solve_bvp"):
+        b = res[name]
+        rows.append(
+            (
+                name.replace("_", " "),
+                f"{b['median_ms']:.1f} ms/solve, agree {b['agree_within_1um']}/{b['configs']}"
+                f" (max diff {b['max_tip_diff_m']:.1e} m)",
+            )
+        )
+    rows += [
+        ("single vs SciPy shooting", f"{res['ratio_single_vs_scipy_shooting']:.1f}x faster"),
+        ("solve_batch vs SciPy shooting", f"{res['ratio_batch_vs_scipy_shooting']:.0f}x faster"),
+    ]
+    width = max(len(r[0]) for r in rows)
+    for name, value in rows:
+        print(f"  {name:<{width}}  {value}")
+
+
+def plot(points, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    for name in SOLVERS:
+        pts = [p for p in points if p["solver"] == name]
+        if pts:
+            ax.loglog(
+                [p["us_per_solve"] for p in pts],
+                [max(p["max_tip_error_m"], 1e-16) for p in pts],
+                "o-",
+                label=name,
+            )
+            for p in pts:
+                ax.annotate(
+                    str(p["steps"]),
+                    (p["us_per_solve"], max(p["max_tip_error_m"], 1e-16)),
+                    textcoords="offset points",
+                    xytext=(4, 4),
+                    fontsize=8,
+                )
+    ax.axhline(1e-6, color="grey", lw=0.8, ls="--", label="1 µm target")
+    ax.set_xlabel("time per solve in solve_batch (µs)")
+    ax.set_ylabel("max tip error vs Adaptive reference (m)")
+    ax.set_title("work-precision (labels: steps per section)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
