@@ -27,15 +27,17 @@ constraints exactly (rounding).
 **Starts.** A table of `num_seeds` quasi-random valid actuations is solved once (it does
 not depend on the target, so under `jax.vmap` over targets it is computed once for the
 batch); the iteration starts from the stable one whose tip is closest to the target (or
-from `initial_actuation`). An attempt ends when it stalls (the damping exceeds $10^8$,
-eight accepted steps in a row reduce $c$ by less than $10^{-6}$ relative, or the start has
-no Jacobian) or uses up its share of the iterations; then the next nearest seed is tried,
-up to `restarts` times.
+from `initial_actuation`). An attempt ends when it stalls (the damping exceeds $10^6$,
+three accepted steps in a row reduce $c$ by less than $10^{-3}$ relative each, or the start
+has no Jacobian) or uses up its share of the iterations; then the next nearest seed is
+tried, up to `restarts` times. Near a reachable target the Gauss--Newton steps reduce $c$
+by far more than that (quadratic convergence), so a plateau means a local minimum.
 
 **Result.** Success when the position error is within `tolerance` (and the orientation
-error within `orientation_tolerance`); "unreachable" when the last attempt stalled: the tip
-is then at a local minimum of the error, and the closest point found over all attempts is
-returned; otherwise the iteration cap. Everything is one `lax.while_loop`, so it jits and
+error within `orientation_tolerance`); "unreachable" when every attempt ended without
+reaching it (each at a local minimum of the error or out of its share): the closest point
+found over all attempts is returned; "max_iterations_reached" when `max_iterations` ran out
+with attempts left. Everything is one `lax.while_loop`, so it jits and
 vmaps; under `vmap` the batch runs until its slowest element stops.
 """
 
@@ -61,9 +63,10 @@ class IK_RESULTS(eqx.Enumeration):  # noqa: N801  (named like optimistix's RESUL
         "actuation returned is the best one found. Try a larger `max_iterations`."
     )
     unreachable = (
-        "The iteration stalled at a local minimum of the tip error: the target appears "
-        "unreachable (outside the workspace, or behind a limit), and the actuation returned "
-        "gives the closest point found. Another `initial_actuation` may find a closer one."
+        "Every start ended at a local minimum of the tip error (or used up its share of the "
+        "iterations) without reaching the target: it appears unreachable (outside the "
+        "workspace, or behind a limit), and the actuation returned gives the closest point "
+        "found. More `restarts` or another `initial_actuation` may find a closer one."
     )
     no_initial_equilibrium = (
         "No (stable) equilibrium was found at the initial actuation, so there was nothing "
@@ -295,7 +298,7 @@ def _inverse_kinematics(
         pick = lambda new, old: jax.tree.map(  # noqa: E731
             lambda a, b: jnp.where(accept, a, b), new, old
         )
-        slow_step = accept & ~first & (c.cost - cost_trial <= 1e-6 * c.cost)
+        slow_step = accept & ~first & (c.cost - cost_trial <= 1e-3 * c.cost)
         slow = jnp.where(slow_step, c.slow + 1, jnp.where(accept, 0, c.slow))
         damping = jnp.where(first, c.damping, jnp.where(accept, c.damping / 3, c.damping * 4))
         damping = jnp.maximum(damping, 1e-9)
@@ -309,7 +312,7 @@ def _inverse_kinematics(
         reached = accept & reached_of(sol_trial)
         # An attempt ends when it stalls (damping blown up, no progress, or no Jacobian
         # at its start) or uses up its share of the iterations; then the next start.
-        stuck = (damping > 1e8) | (slow >= 8) | (first & ~good_trial)
+        stuck = (damping > 1e6) | (slow >= 3) | (first & ~good_trial)
         give_up = ~reached & (stuck | (c.local + 1 >= settings["per_attempt"]))
         attempt = jnp.where(give_up, c.attempt + 1, c.attempt)
         more = attempt < usable_starts
@@ -332,7 +335,7 @@ def _inverse_kinematics(
             best_solution=best(sol_trial, c.best_solution),
             best_cost=jnp.where(better, cost_trial, c.best_cost),
             reached=reached,
-            stalled=give_up & ~more & stuck,
+            stalled=give_up & ~more,
         )
 
     final = jax.lax.while_loop(cond, body, init)

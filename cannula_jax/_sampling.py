@@ -231,7 +231,10 @@ def _from_unit(xp, limits, u):
     # Written once for NumPy (sampling, in float64 whatever JAX's precision, so that the
     # constraints hold exactly) and jax.numpy (differentiable, inside jit).
     n = limits.rotation_lower.shape[0]
-    rotation = limits.rotation_lower + u[..., :n] * (limits.rotation_upper - limits.rotation_lower)
+    # Explicit leading axes: strict rank promotion forbids broadcasting (n,) against (B, n).
+    lead = (1,) * (u.ndim - 1) + (n,)
+    lower = limits.rotation_lower.reshape(lead)
+    rotation = lower + u[..., :n] * (limits.rotation_upper.reshape(lead) - lower)
     t = u[..., n:]
     beta = [None] * n
     width = xp.ones(u.shape[:-1], u.dtype)

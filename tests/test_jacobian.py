@@ -54,9 +54,10 @@ def _central_differences(pose, robot, q, h):
 
 
 CONFIGURATIONS = [
-    # (robot, rotation, translation)
+    # (robot, rotation, translation). None has two cut points (tube tips, starts of curved
+    # parts) coinciding: there the tip is only one-sided differentiable in beta.
     ("test", [0.4, -1.3, 2.0], [-0.12, -0.10, -0.08]),  # the published reference pose
-    ("test", [2.5, 0.3, -0.7], [-0.15, -0.11, -0.05]),  # staggered, all tubes moved
+    ("test", [2.5, 0.3, -0.7], [-0.155, -0.11, -0.05]),  # staggered, all tubes moved
     ("test", [-1.0, 1.2, 0.1], [-0.21, -0.17, -0.11]),  # tubes mostly withdrawn
     ("test", [0.2, 0.9, -2.2], [-0.06, -0.04, -0.02]),  # tubes far out, curved parts exposed
     ("helix", [0.3, -0.8], [-0.08, -0.03]),  # a helical inner tube
@@ -143,7 +144,7 @@ def test_invalid_actuation_is_rejected_with_the_tube_named(test_robot):
 
 
 def test_vmap_of_tip_jacobian_matches_a_python_loop(test_robot):
-    rotations = jnp.array([[0.4, -1.3, 2.0], [1.0, 0.2, -0.3], [0.1, 0.2, 0.3]])
+    rotations = jnp.array([[0.4, -1.3, 2.0], [0.1, 0.2, 0.3], [0.1, 0.2, 0.3]])
     translations = jnp.array([[-0.12, -0.10, -0.08], [-0.15, -0.11, -0.07], [-0.05, -0.1, -0.08]])
     # The last element is invalid (tube 1's base in front of tube 2's): flagged, NaN.
     batch, sols = jax.vmap(
