@@ -574,6 +574,95 @@ def _print_ik(record: dict) -> None:
         click.echo(f"{name:<{width}}  {a:>14.2f}  {b:>16.2f}")
 
 
+@cli.command()
+@_ROBOT
+@click.option(
+    "--tube",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Which tube to rotate, 1 = innermost (default: the outermost).",
+)
+@click.option("--from-deg", type=float, default=0.0, show_default=True, help="Start angle, deg.")
+@click.option("--to-deg", type=float, default=360.0, show_default=True, help="End angle, deg.")
+@click.option(
+    "--points", type=click.IntRange(min=2), default=181, show_default=True, help="Path points."
+)
+@click.option("--back", is_flag=True, help="Also sweep back from --to-deg to --from-deg.")
+@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
+@click.option(
+    "--plot",
+    type=click.Path(dir_okay=False, writable=True),
+    help="Save the S-curve (tip angle against base angle) to this PNG file.",
+)
+def sweep(robot_file, tube, from_deg, to_deg, points, back, as_json, plot):
+    """Rotate one tube of the robot in ROBOT.toml along a path and report snaps.
+
+    The rotated tube's angle goes from its [actuation] rotation + FROM to + TO in POINTS
+    steps, the other tubes held at the file's actuation. Each point is warm-started from
+    the previous one (quasi-static motion); where the followed equilibrium branch folds,
+    the robot snaps to another stable equilibrium. For example:
+
+    \b
+    cannula sweep examples/paper_robot.toml --tube 2 --back --plot s_curve.png
+
+    Exit status: 0 on success (snaps or not), 1 for an invalid file or option, 3 when some
+    point of the path has no equilibrium.
+    """
+    from ._sweep import sweep as sweep_
+
+    robot_file = _load(robot_file)
+    robot = robot_file.robot
+    n = robot.num_tubes
+    tube = n if tube is None else tube
+    if tube > n:
+        raise click.BadParameter(f"the robot has {n} tubes; got {tube}.", param_hint="--tube")
+    j = tube - 1
+    reference = 0 if j != 0 else min(1, n - 1)
+    rotation, translation = _actuation(robot_file, None, None)
+    angles = np.deg2rad(np.linspace(from_deg, to_deg, points))
+    path = np.repeat(rotation[None], points, axis=0)
+    path[:, j] = rotation[j] + angles
+    directions = [("forward", path)] + ([("back", path[::-1])] if back else [])
+    results = {}
+    with _user_errors("invalid sweep"), _quiet_stability_warning():
+        for name, rotations in directions:
+            results[name] = sweep_(robot, rotations, translation)
+    record = {"robot": robot_file.name, "rotated_tube": robot_file.tube_names[j]}
+    for name, result in results.items():
+        deg = np.rad2deg(np.asarray(result.rotation)[:, j] - rotation[j])
+        record[name] = {
+            "snap_at_deg": deg[result.snap_indices].tolist(),
+            "fold_after_deg": deg[result.fold_indices].tolist(),
+            "all_converged": bool(np.all(np.asarray(result.converged))),
+            "all_stable": bool(np.all(np.asarray(result.stable))),
+            "min_stability_margin": float(np.nanmin(np.asarray(result.stability_margin))),
+        }
+    if as_json:
+        _echo_json(record)
+    else:
+        click.echo(f"rotating {record['rotated_tube']} from {from_deg:g} to {to_deg:g} deg")
+        for name in results:
+            r = record[name]
+            snaps = ", ".join(f"{a:.1f}" for a in r["snap_at_deg"]) or "none"
+            click.echo(
+                f"{name:>8}: snaps at (deg) {snaps}; smallest stability margin "
+                f"{r['min_stability_margin']:.3g}"
+            )
+    if plot:
+        _use_agg()
+        from ._plot import plot_sweep
+
+        ax = None
+        for (name, result), colour in zip(results.items(), ("tab:blue", "tab:red")):
+            ax = plot_sweep(result, ax, tube=j, relative_to=reference, label=name, colour=colour)
+        ax.figure.savefig(plot, dpi=120, bbox_inches="tight")
+        if not as_json:
+            click.echo(f"picture saved to {plot}")
+    if not all(record[name]["all_converged"] for name in results):
+        click.echo("Error: no equilibrium found at some point of the path", err=True)
+        click.get_current_context().exit(NOT_FOUND)
+
+
 def main(argv=None):
     """Entry point of the `cannula` console script (and `python -m cannula_jax`)."""
     return cli.main(args=argv, prog_name="cannula")

@@ -183,7 +183,7 @@ def invoke(*args):
     return CliRunner().invoke(cli, [str(a) for a in args])
 
 
-@pytest.mark.parametrize("command", [[], ["demo"], ["solve"], ["workspace"], ["ik"]])
+@pytest.mark.parametrize("command", [[], ["demo"], ["solve"], ["workspace"], ["ik"], ["sweep"]])
 def test_help_everywhere(command):
     result = invoke(*command, "--help")
     assert result.exit_code == 0 and "Usage:" in result.output, result.output

@@ -192,3 +192,31 @@ def test_sampled_design_test_agrees_with_closed_form(fraction):
     check = cj.snap_free(robot, translation[None], rotations_per_tube=4)
     assert check.snap_free == (fraction < 1)
     np.testing.assert_allclose(check.worst_margin, closed_form_margin(lam, 0.1, 0.0), atol=1e-6)
+
+
+def test_cli_sweep_reports_the_snap_of_the_python_api(tmp_path, full_turn):
+    from click.testing import CliRunner
+
+    from cannula_jax._cli import cli
+
+    fraction = 1.3
+    robot, translation, _ = two_tube_near_threshold(fraction)
+    kappa = float(robot.tubes[0].precurvature.curvatures[0])
+    tube = (
+        "[[tube]]\nouter_diameter_mm = 2.0\ninner_diameter_mm = 1.0\nyoungs_modulus_gpa = 50\n"
+        f"poisson_ratio = 0.3\nlength_mm = 100\nprecurvature = {{ kind = 'arc', "
+        f"curvature_per_m = {kappa!r} }}\n"
+    )
+    path = tmp_path / "two_tubes.toml"
+    path.write_text("idealised_nesting = true\n" + tube + tube)
+    result = CliRunner().invoke(cli, ["sweep", str(path), "--points", "121", "--back", "--json"])
+    assert result.exit_code == 0, result.output
+    import json
+
+    record = json.loads(result.output)
+    expected = cj.sweep(robot, full_turn, translation)
+    (snap,) = expected.snap_indices
+    assert record["forward"]["snap_at_deg"] == pytest.approx([np.rad2deg(full_turn[snap, 1])])
+    # Sweeping back snaps at the mirror angle: hysteresis.
+    assert record["back"]["snap_at_deg"] == pytest.approx([360 - np.rad2deg(full_turn[snap, 1])])
+    assert record["forward"]["all_stable"] and record["back"]["all_stable"]
