@@ -56,7 +56,8 @@ class Solution(eqx.Module):
       the transmissions; the constant bending energy of curved parts held straight
       behind $s = 0$ is not included).
     - `residual`: `(n,)` the tube-end conditions $u_{iz}(\ell_i) - \tau_i(\ell_i)$, 1/m.
-    - `converged`: bool. `result`: a [`RESULTS`][] code. `num_steps`: Newton iterations.
+    - `converged`: bool. `result`: a [`RESULTS`][] code. `num_steps`: Newton iterations
+      (all starts tried, plus the final one; see `branch` in [`solve`][]).
     - `stable`: bool, whether the equilibrium is a strict local minimum of the energy
       (the conjugate-point test of `_stability`; False if not converged).
     - `stability_margin`: $\min_\ell \det\partial r(\ell)/\partial\zeta$, positive iff

@@ -44,7 +44,7 @@ def _attempt(robot, rotation, translation, guess, integrator, secs, rtol, atol, 
     root = find_root(robot, rotation, translation, guess, integrator, secs, rtol, atol, max_steps)
     det = focal_determinant(robot, rotation, translation, root.value, integrator, secs)
     ok = (RESULTS.promote(root.result) == RESULTS.successful) & jnp.all(jnp.isfinite(root.value))
-    return root.value, ok, stability_margin(det)
+    return root.value, ok, stability_margin(det), root.stats["num_steps"]
 
 
 def _choose_branch(robot, rotation, translation, guess, integrator, secs, rtol, atol, max_steps):
@@ -53,7 +53,7 @@ def _choose_branch(robot, rotation, translation, guess, integrator, secs, rtol, 
     The first start is `guess`; if Newton from it fails or lands on an unstable
     equilibrium, the starts of `retry_shifts` are tried in order and the first stable
     equilibrium is taken (failing that, the first converged one). Returns the twist rates
-    and the index of the start they came from (0: `guess`).
+    the index of the start they came from (0: `guess`) and the Newton steps of all starts.
     """
     # No derivatives flow through the choice (a while loop cannot be reverse-differentiated);
     # the caller converges once more from the result with the implicit adjoint.
@@ -73,12 +73,12 @@ def _choose_branch(robot, rotation, translation, guess, integrator, secs, rtol, 
     # One loop for the first start and the retries, so that Newton is traced (and
     # compiled) once.
     def cond(carry):
-        k, _, ok, margin, _ = carry
+        k, _, ok, margin, _, _ = carry
         return ~(ok & (margin > 0)) & (k < shifts.shape[0])
 
     def body(carry):
-        k, zeta, ok, margin, taken = carry
-        z, ok_k, margin_k = _attempt(
+        k, zeta, ok, margin, taken, steps = carry
+        z, ok_k, margin_k, steps_k = _attempt(
             robot, rotation, translation, start(k), integrator, secs, rtol, atol, max_steps
         )
         take = ok_k & ((margin_k > 0) | ~ok)
@@ -88,11 +88,12 @@ def _choose_branch(robot, rotation, translation, guess, integrator, secs, rtol, 
             ok | ok_k,
             jnp.where(take, margin_k, margin),
             jnp.where(take, k, taken),
+            steps + steps_k,
         )
 
-    init = (0, guess, jnp.zeros((), bool), jnp.full((), -jnp.inf, guess.dtype), 0)
-    _, zeta, _, _, taken = jax.lax.while_loop(cond, body, init)
-    return zeta, taken
+    init = (0, guess, jnp.zeros((), bool), jnp.full((), -jnp.inf, guess.dtype), 0, 0)
+    _, zeta, _, _, taken, steps = jax.lax.while_loop(cond, body, init)
+    return zeta, taken, steps
 
 
 def _solve_core(
@@ -120,12 +121,12 @@ def _solve_core(
     if guess is None:
         guess = rigid_guess(robot, safe_rotation, safe_translation, integrator, secs)
     guess = jnp.asarray(guess, dtype)
-    taken = jnp.zeros((), int)
+    taken = search_steps = jnp.zeros((), int)
     if branch == "stable":
         # Choose the branch without derivatives, then converge once more from it with the
         # implicit adjoint (one Newton step when already at the root), so that derivatives
         # are those of the chosen equilibrium.
-        guess, taken = _choose_branch(
+        guess, taken, search_steps = _choose_branch(
             robot,
             safe_rotation,
             safe_translation,
@@ -193,7 +194,7 @@ def _solve_core(
         residual=jnp.where(valid, residual, jnp.nan),
         converged=converged,
         result=result,
-        num_steps=root.stats["num_steps"],
+        num_steps=search_steps + root.stats["num_steps"],
         stable=converged & (margin > 0),
         stability_margin=nan_unless(margin),
     )
