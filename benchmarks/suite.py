@@ -304,17 +304,19 @@ def work_precision(robot, base_translation, spread, size, seed):
         for i in range(r):
             if not bool(result.converged[i]):
                 continue
-            if i not in reference:
+            # The reference is warm-started from this result, so that it checks the same
+            # equilibrium (the branch reached can differ between integrators).
+            key = (i, tuple(np.round(np.asarray(result.base_twist_rate[i]), 6)))
+            if key not in reference:
                 ref = tight(
                     jnp.asarray(rotations[i]),
                     jnp.asarray(translations[i]),
                     result.base_twist_rate[i],
                 )
-                reference[i] = np.asarray(ref.tip_position) if bool(ref.converged) else None
-            if reference[i] is not None:
-                errors.append(
-                    float(np.max(np.abs(reference[i] - np.asarray(result.tip_position[i]))))
-                )
+                reference[key] = np.asarray(ref.tip_position) if bool(ref.converged) else None
+            if reference[key] is not None:
+                tip = np.asarray(result.tip_position[i])
+                errors.append(float(np.max(np.abs(reference[key] - tip))))
         label = f"{name}, {integrator.steps} steps/section" + (
             " (default)" if steps is None else ""
         )

@@ -536,7 +536,7 @@ def solve_batch(
     newton_steps: int = 12,
     max_steps: int = 40,
     branch: str = "stable",
-    chunk_size: int = 4096,
+    chunk_size: int = 1024,
     devices=None,
     progress: bool = False,
 ) -> BatchSolution:
