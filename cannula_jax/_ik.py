@@ -381,7 +381,7 @@ def inverse_kinematics(
     orientation_weight: float = 0.05,
     require_stable: bool = True,
     num_seeds: int = 256,
-    restarts: int = 3,
+    restarts: int = 5,
     seed: int = 0,
     integrator: AbstractIntegrator = FixedSteps(),
     max_steps: int = 40,

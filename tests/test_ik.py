@@ -19,7 +19,9 @@ def ik_run(test_robot):
     # Targets: tips of stable equilibria at quasi-random actuations (so reachable), drawn
     # with another seed than IK's own seed table; plus two points out of reach.
     rotation, translation = cj.sample_actuations(test_robot, NUM_TARGETS + 20, seed=1234)
-    forward = cj.solve_many(test_robot, rotation, translation, progress=False, chunk_size=256)
+    forward = cj.solve_many(
+        test_robot, rotation, translation, progress=False, chunk_size=256, branch="nearest"
+    )
     keep = np.flatnonzero(forward["converged"] & forward["stable"])[:NUM_TARGETS]
     assert keep.size == NUM_TARGETS
     targets = np.concatenate([forward["tip_position"][keep], UNREACHABLE])
@@ -49,8 +51,11 @@ def test_the_actuations_found_are_valid_and_reproduce_the_tip(test_robot, ik_run
             continue
         a, b = np.asarray(result.rotation[k]), np.asarray(result.translation[k])
         assert not actuation_violations(test_robot, a, b)
-        # Re-solved from the rigid guess, not from IK's warm start.
-        again = cj.solve(test_robot, a, b)
+        # Solved again outside IK (the robot can be bistable: IK follows one stable branch
+        # by continuation, so the re-solve starts from its equilibrium, not from scratch).
+        guess = result.solution.base_twist_rate[k]
+        again = cj.solve(test_robot, a, b, initial_guess=guess, branch="nearest")
+        assert bool(again.stable)
         assert_close("tip_position", again.tip_position, result.tip_position[k], atol=1e-9)
         assert np.linalg.norm(np.asarray(again.tip_position) - targets[k]) <= 1e-4
 

@@ -83,17 +83,17 @@ def test_tip_jacobian_matches_central_differences(
     assert np.all(error < 1e-6), f"relative error per column {error}"
 
 
-def test_jacfwd_and_jacrev_agree_with_tip_jacobian(helical_robot):
+def test_jacrev_of_solve_agrees_with_tip_jacobian(helical_robot):
+    # Reverse mode through solve's implicit adjoint against tip_jacobian's forward-mode
+    # implicit differentiation (jacfwd = jacrev for solve itself is tested in test_api).
     rotation, translation = jnp.array([0.3, -0.8]), jnp.array([-0.08, -0.03])
 
     def tip(q):
         return cj.solve(helical_robot, q[:2], q[2:], branch="nearest").tip_position
 
-    q = jnp.concatenate([rotation, translation])
-    forward, reverse = jax.jacfwd(tip)(q), jax.jacrev(tip)(q)
-    assert_close("jacrev", reverse, forward, atol=1e-12)
+    reverse = jax.jacrev(tip)(jnp.concatenate([rotation, translation]))
     J = cj.tip_jacobian(helical_robot, rotation, translation)
-    assert_close("tip_jacobian rows 0-2", J[:3], forward, atol=1e-10)
+    assert_close("tip_jacobian rows 0-2", J[:3], reverse, atol=1e-10)
 
 
 def test_jacobian_is_finite_at_and_near_a_tube_end_passing_a_curvature_transition(

@@ -5,6 +5,7 @@ import os
 import pathlib
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -97,7 +98,10 @@ def test_workspace_matches_single_solves(test_robot, small_workspace):
     assert_close("rotation", w.rotation, rotation, atol=0)
     compared = 0
     for k in range(24):
-        one = cj.solve(test_robot, rotation[k], translation[k], throw=False, branch="nearest")
+        with warnings.catch_warnings():
+            # Some samples are unstable on the "nearest" branch; that is compared, not an error.
+            warnings.simplefilter("ignore", cj.UnstableEquilibriumWarning)
+            one = cj.solve(test_robot, rotation[k], translation[k], throw=False, branch="nearest")
         # Newton iterations that wander for many steps amplify rounding differences between
         # the batched and the single program; elements that converge quickly must agree.
         if int(one.num_steps) <= 10 and int(w.num_steps[k]) <= 10:
