@@ -48,6 +48,7 @@ def test_invalid_actuation_inside_jit_is_flagged(test_robot):
     assert sol.result == cj.RESULTS.invalid_actuation
 
 
+@pytest.mark.slow  # duplicated by a faster test; run with -m slow
 def test_vmap_over_robots_of_the_same_structure():
     make = lambda k: cj.Robot(
         [
@@ -87,6 +88,7 @@ def _tip_x(robot, curvature, length):
     return sol.tip_position[0]
 
 
+@pytest.mark.slow  # duplicated by a faster test; run with -m slow
 def test_gradient_with_respect_to_design_matches_finite_differences(test_robot):
     k0, l0 = jnp.asarray(25.0), jnp.asarray(0.25)
     grad_k, grad_l = jax.grad(_tip_x, argnums=(1, 2))(test_robot, k0, l0)
@@ -152,6 +154,7 @@ def test_float32_gives_the_same_shape_roughly():
     np.testing.assert_allclose(tip * 1e3, [31.897, -41.713, 76.601], atol=1e-2)
 
 
+@pytest.mark.slow  # duplicated by a faster test; run with -m slow
 def test_derivatives_in_rotation_and_translation_match_finite_differences(test_robot):
     # The cut points move with beta, so the tip is differentiable in the translations;
     # forward and reverse mode agree (implicit differentiation of the Newton root).

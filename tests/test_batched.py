@@ -44,6 +44,7 @@ def test_solve_batch_flags_an_invalid_element(batch):
     assert bool(jnp.all(jnp.delete(out.converged, 5)))
 
 
+@pytest.mark.slow  # duplicated by a faster test; run with -m slow
 def test_solve_batch_newton_jacobian_is_the_derivative_of_the_residual(test_robot):
     # The variational equations stepped with the tableau must equal forward-mode autodiff
     # of the same discrete residual.
