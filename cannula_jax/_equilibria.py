@@ -35,6 +35,11 @@ def start_shifts(num_tubes: int, per_tube: int) -> np.ndarray:
     return np.asarray(rows).reshape(-1, num_tubes)
 
 
+def _starts_per_tube(num_tubes: int, given: int | None) -> int:
+    """The default start grid: 12 shifts for two tubes, 8 per outer tube for three, 4 beyond."""
+    return int({1: 1, 2: 12, 3: 8}.get(num_tubes, 4) if given is None else given)
+
+
 @eqx.filter_jit
 def _multistart(robot, rotation, translation, shifts, scales, integrator, rtol, atol, max_steps):
     dtype = jnp.result_type(float)
@@ -94,9 +99,7 @@ def equilibria(
     """
     rotation, translation = check_actuation("equilibria", robot, rotation, translation)
     n = robot.num_tubes
-    if starts_per_tube is None:
-        starts_per_tube = {1: 1, 2: 12, 3: 8}.get(n, 4)
-    shifts = start_shifts(n, int(starts_per_tube))
+    shifts = start_shifts(n, _starts_per_tube(n, starts_per_tube))
     if isinstance(integrator, FixedSteps):
         integrator = integrator.for_robot(robot)
     dtype = jnp.result_type(float)
@@ -194,9 +197,7 @@ def snap_free(
     trans = np.repeat(translations, grid.shape[0], axis=0)
     for j in range(rotations.shape[0]):
         check_actuation("snap_free", robot, rotations[j], trans[j])
-    if starts_per_tube is None:
-        starts_per_tube = {1: 1, 2: 12, 3: 8}.get(n, 4)
-    shifts = start_shifts(n, int(starts_per_tube))
+    shifts = start_shifts(n, _starts_per_tube(n, starts_per_tube))
     if isinstance(integrator, FixedSteps):
         integrator = integrator.for_robot(robot)
     dtype = jnp.result_type(float)

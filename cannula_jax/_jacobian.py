@@ -31,10 +31,10 @@ import numpy as np
 from ._custom_types import Array, ArrayLike, Float
 from ._integrator import AbstractIntegrator, FixedSteps, integrate
 from ._precurvature import _concrete
-from ._robot import Robot, actuation_violations
+from ._robot import Robot
 from ._shooting import base_twist, stacked_sections
 from ._solution import RESULTS, ConvergenceError, Solution
-from ._solve import solve
+from ._solve import check_actuation, solve
 from ._vector_field import FullState, full_field, rotation_z
 
 
@@ -160,20 +160,8 @@ def tip_jacobian(
 
 def _validate(robot, rotation, translation, initial_guess) -> None:
     """The boundary checks of `solve`, without solving."""
-    if not isinstance(robot, Robot):
-        raise TypeError(f"tip_jacobian: `robot` must be a cj.Robot; got {type(robot).__name__}.")
+    check_actuation("tip_jacobian", robot, rotation, translation)
     n = robot.num_tubes
-    for name, value in (("rotation", rotation), ("translation", translation)):
-        if jnp.shape(value) != (n,):
-            raise ValueError(
-                f"tip_jacobian: `{name}` must have shape ({n},), one entry per tube "
-                f"(innermost first); got shape {jnp.shape(value)}."
-            )
-    concrete = [_concrete(rotation), _concrete(translation), _concrete(robot.lengths)]
-    if all(c is not None for c in concrete):
-        problems = actuation_violations(robot, concrete[0], concrete[1])
-        if problems:
-            raise ValueError("tip_jacobian: invalid actuation: " + " ".join(problems))
     if isinstance(initial_guess, Solution):
         initial_guess = initial_guess.base_twist_rate
     if initial_guess is not None and jnp.shape(initial_guess) != (n,):
