@@ -539,6 +539,7 @@ def solve_batch(
     chunk_size: int = 1024,
     devices=None,
     progress: bool = False,
+    progress_label: str = "solve_batch",
 ) -> BatchSolution:
     r"""Solve many actuations of one robot; the fast path for workspaces and benchmarks.
 
@@ -563,7 +564,8 @@ def solve_batch(
     - `devices`: devices to shard each chunk over (`jax.sharding.NamedSharding` on a 1-D
       mesh); default all local devices of the default backend. With one device nothing
       is sharded. `chunk_size` is rounded up to a multiple of their number.
-    - `progress`: show a progress bar over the chunks (tqdm).
+    - `progress`: show a progress bar (tqdm, in solves, updated once per chunk);
+      `progress_label` is its description.
 
     **Returns:** a [`BatchSolution`][] (NumPy-backed JAX arrays on the host side of the
     loop; read `converged` and `result` per element, nothing is raised).
@@ -628,17 +630,16 @@ def solve_batch(
     from ._solve import retry_shifts
 
     shifts = retry_shifts(n, dtype) if branch == "stable" else np.zeros((0, n), dtype)
-    starts = range(0, max(batch, 1), chunk)
-    if progress:
-        from tqdm.auto import tqdm
+    from tqdm.auto import tqdm
 
-        starts = tqdm(starts, desc="solve_batch", unit="chunk")
     pieces = []
-    for start in starts:
-        count = min(start + chunk, batch) - start
-        index = np.minimum(np.arange(start, start + chunk), max(batch - 1, 0))
-        a = _place(jnp.asarray(rotations[index]), sharding)
-        b = _place(jnp.asarray(translations[index]), sharding)
-        out = runner.solve_stable(a, b, shifts, np.arange(chunk) < count)
-        pieces.append(jax.tree.map(lambda x, m=count: x[:m], out))
+    with tqdm(total=batch, unit="solve", disable=not progress, desc=progress_label) as bar:
+        for start in range(0, max(batch, 1), chunk):
+            count = min(start + chunk, batch) - start
+            index = np.minimum(np.arange(start, start + chunk), max(batch - 1, 0))
+            a = _place(jnp.asarray(rotations[index]), sharding)
+            b = _place(jnp.asarray(translations[index]), sharding)
+            out = runner.solve_stable(a, b, shifts, np.arange(chunk) < count)
+            pieces.append(jax.tree.map(lambda x, m=count: x[:m], out))
+            bar.update(max(count, 0))
     return jax.tree.map(lambda *x: jnp.concatenate(x)[:batch], *pieces)

@@ -1,9 +1,11 @@
 r"""Workspace sampling: many actuations, solved in chunks, sharded over devices.
 
 The actuations come from [`sample_actuations`][] (quasi-random, uniform over the valid
-set). They are solved `chunk_size` at a time by one compiled, `vmap`-ed [`solve`][] whose
-outputs are reduced to tip quantities, so memory stays bounded by one chunk whatever
-`n_samples` is.
+set). They are solved `chunk_size` at a time by [`solve_batch`][] (the structure-of-arrays
+Newton pass with `solve` as the fallback, same equilibria as `vmap(solve)`), whose outputs
+are tip quantities only, so memory stays bounded by one chunk whatever `n_samples` is.
+With an integrator other than [`FixedSteps`][], solve options that `solve_batch` does not
+take, or several processes, each chunk is one compiled `vmap(solve)` instead.
 
 **Devices.** Each chunk is laid out along a one-axis mesh of `devices` with
 `jax.sharding.NamedSharding(mesh, PartitionSpec("batch"))` and the compiled function is
@@ -129,7 +131,8 @@ def solve_many(
 ) -> dict:
     """Solve `(N, n)` actuations in chunks, sharded over `devices`; tip quantities as NumPy.
 
-    The workhorse of [`workspace`][], for actuations of your own.
+    The workhorse of [`workspace`][], for actuations of your own. Returns a dict with the
+    fields of [`Workspace`][] other than the actuations.
     """
     rotation = np.asarray(rotation, dtype=np.float64)
     translation = np.asarray(translation, dtype=np.float64)
@@ -146,6 +149,19 @@ def solve_many(
     devices = list(jax.devices() if devices is None else devices)
     if not devices:
         raise ValueError("solve_many: `devices` is empty.")
+    if isinstance(integrator, FixedSteps) and set(solve_options) <= _BATCH_OPTIONS:
+        if jax.process_count() == 1:
+            return _solve_many_batched(
+                robot,
+                rotation,
+                translation,
+                chunk_size,
+                progress,
+                devices,
+                integrator,
+                max_steps,
+                solve_options,
+            )
     per_device = max(1, -(-int(chunk_size) // len(devices)))
     chunk = per_device * len(devices)
     sharding = NamedSharding(_mesh(devices), PartitionSpec("batch"))
@@ -173,6 +189,41 @@ def solve_many(
             pieces.append({k: v[:size] for k, v in out.items()})
             bar.update(size)
     return {k: np.concatenate([p[k] for p in pieces]) for k in pieces[0]}
+
+
+# The options of `solve` that `solve_batch` takes with the same meaning.
+_BATCH_OPTIONS = frozenset({"rtol", "atol", "branch"})
+
+
+def _solve_many_batched(
+    robot, rotation, translation, chunk_size, progress, devices, integrator, max_steps, options
+) -> dict:
+    from ._batched import solve_batch
+
+    out = solve_batch(
+        robot,
+        rotation,
+        translation,
+        integrator=integrator,
+        max_steps=int(max_steps),
+        chunk_size=int(chunk_size),
+        devices=devices,
+        progress=progress,
+        progress_label="workspace",
+        **options,
+    )
+    fields = dict(
+        tip_position=out.tip_position,
+        tip_rotation=out.tip_rotation,
+        converged=out.converged,
+        stable=out.stable,
+        stability_margin=out.stability_margin,
+        result=out.result._value,
+        base_torque=out.base_torque,
+        energy=out.energy,
+        num_steps=out.num_steps,
+    )
+    return {k: np.asarray(v) for k, v in fields.items()}
 
 
 def workspace(
