@@ -102,16 +102,22 @@ def _combine(y, h, ks, coefficients):
     )
 
 
-def _integrate(integrator: FixedSteps, field, y0, secs, observe=None, acc0=None):
+def _integrate(integrator: FixedSteps, field, y0, secs, active, observe=None, acc0=None):
     """Step `field(t, y, section)` (with `t` in [0, 1] on each section) over all sections.
 
     `observe(y, acc)` is folded over the state after every step; returns `(y, acc)`.
+    `active`: `(sections,)` bool, not batched: False for a section that has zero length in
+    every element of the batch, which is then skipped (integrating it would leave `y` and
+    `acc` exactly as they are, but cost all of its steps; fully overlapping tubes give two
+    such sections out of three).
     """
     c, b, a_lower, stages = _tableau(integrator)
     steps = integrator.steps
     h = 1.0 / steps
 
-    def section_body(carry, section):
+    def section_body(carry, section_active):
+        section, on = section_active
+
         def step(k, carry):
             y, acc = carry
             t = k * h
@@ -122,7 +128,8 @@ def _integrate(integrator: FixedSteps, field, y0, secs, observe=None, acc0=None)
             y = _combine(y, h, ks, b)
             return y, (acc if observe is None else observe(y, acc))
 
-        return jax.lax.fori_loop(0, steps, step, carry), None
+        run = lambda c: jax.lax.fori_loop(0, steps, step, c)  # noqa: E731
+        return jax.lax.cond(on, run, lambda c: c, carry), None
 
     # Per-tube columns, so that under vmap each is a contiguous (batch,) array.
     n = secs.present.shape[-1]
@@ -133,7 +140,7 @@ def _integrate(integrator: FixedSteps, field, y0, secs, observe=None, acc0=None)
         kappa=[secs.kappa[:, i] for i in range(n)],
         tau=[secs.tau[:, i] for i in range(n)],
     )
-    (y, acc), _ = jax.lax.scan(section_body, (y0, acc0), columns)
+    (y, acc), _ = jax.lax.scan(section_body, (y0, acc0), (columns, active))
     return y, acc
 
 
@@ -329,7 +336,7 @@ def _prepare(robot, rotation, translation):
     return valid, rotation, translation, stacked_sections(robot, translation)
 
 
-def _guess_one(robot, rotation, translation, shift, integrator):
+def _guess_one(robot, rotation, translation, shift, integrator, active):
     """The torsionally rigid first-order guess of `_shooting.rigid_guess`, at the base
     rotation `rotation + shift` (the retry starts of `solve`'s branch choice)."""
     _, rotation, translation, secs = _prepare(robot, rotation, translation)
@@ -338,12 +345,12 @@ def _guess_one(robot, rotation, translation, shift, integrator):
     n = range(field.n)
     _, state, _ = _start(field, robot, rotation + shift, translation, [zero for _ in n])
     end, _ = _integrate(
-        integrator, lambda t, y, sec: field.shooting(t, y, sec, rigid=True), state, secs
+        integrator, lambda t, y, sec: field.shooting(t, y, sec, rigid=True), state, secs, active
     )
     return jnp.stack([-end[2][i] / field.GJ[i] for i in n])
 
 
-def _newton_one(robot, rotation, translation, zeta, steps, integrator, rtol, atol):
+def _newton_one(robot, rotation, translation, zeta, steps, integrator, rtol, atol, active):
     """At most `steps` undamped Newton steps from `zeta` (those of `optimistix.Newton`).
 
     Newton's method is memoryless, so a run continued from where a shorter one stopped is
@@ -356,7 +363,9 @@ def _newton_one(robot, rotation, translation, zeta, steps, integrator, rtol, ato
 
     def residual_jacobian(zeta):
         _, state, tangents = _start(field, robot, rotation, translation, zeta)
-        (end, tangents_end), _ = _integrate(integrator, field.variational, (state, tangents), secs)
+        (end, tangents_end), _ = _integrate(
+            integrator, field.variational, (state, tangents), secs, active
+        )
         return _residual_jacobian(field, tangents_end, end[2])
 
     def cond(carry):
@@ -378,7 +387,7 @@ def _newton_one(robot, rotation, translation, zeta, steps, integrator, rtol, ato
     return jnp.stack(zeta), done, count
 
 
-def _final_one(robot, rotation, translation, zeta, done, count, integrator, rtol, atol):
+def _final_one(robot, rotation, translation, zeta, done, count, integrator, rtol, atol, active):
     """Residual, focal determinants, tip pose and energy at the root `zeta`."""
     valid, rotation, translation, secs = _prepare(robot, rotation, translation)
     field = _Field(robot, translation)
@@ -394,7 +403,7 @@ def _final_one(robot, rotation, translation, zeta, done, count, integrator, rtol
         return jnp.minimum(margin, _det(jac))
 
     (end, _, (R, p, energy)), margin = _integrate(
-        integrator, field.full, (state, tangents, kin0), secs, observe, zero + 1
+        integrator, field.full, (state, tangents, kin0), secs, active, observe, zero + 1
     )
     residual = jnp.stack([end[2][i] / field.GJ[i] for i in n])
     GJ = robot.torsional_stiffness
@@ -425,25 +434,34 @@ def _final_one(robot, rotation, translation, zeta, done, count, integrator, rtol
     )
 
 
+def _active(robot, rotations, translations):
+    """Which sections have non-zero length in some element of the batch (not batched)."""
+    secs = jax.vmap(lambda a, b: _prepare(robot, a, b)[3])(rotations, translations)
+    return jnp.any(secs.upper > secs.lower, axis=0)
+
+
 @eqx.filter_jit
 def _guess_batch(robot, rotations, translations, shift, integrator):
-    return jax.vmap(lambda a, b: _guess_one(robot, a, b, shift, integrator))(
+    active = _active(robot, rotations, translations)
+    return jax.vmap(lambda a, b: _guess_one(robot, a, b, shift, integrator, active))(
         rotations, translations
     )
 
 
 @eqx.filter_jit
 def _newton_batch(robot, rotations, translations, zeta, steps, integrator, rtol, atol):
-    return jax.vmap(lambda a, b, z: _newton_one(robot, a, b, z, steps, integrator, rtol, atol))(
-        rotations, translations, zeta
-    )
+    active = _active(robot, rotations, translations)
+    return jax.vmap(
+        lambda a, b, z: _newton_one(robot, a, b, z, steps, integrator, rtol, atol, active)
+    )(rotations, translations, zeta)
 
 
 @eqx.filter_jit
 def _final_batch(robot, rotations, translations, zeta, done, count, integrator, rtol, atol):
-    return jax.vmap(lambda a, b, z, d, c: _final_one(robot, a, b, z, d, c, integrator, rtol, atol))(
-        rotations, translations, zeta, done, count
-    )
+    active = _active(robot, rotations, translations)
+    return jax.vmap(
+        lambda a, b, z, d, c: _final_one(robot, a, b, z, d, c, integrator, rtol, atol, active)
+    )(rotations, translations, zeta, done, count)
 
 
 @eqx.filter_jit

@@ -225,10 +225,38 @@ def integrate(
     `(sections * points_per_section, ...)`.
     """
 
+    points = integrator.points_per_section
+    fractions = np.arange(1, points + 1) / points
+
     def body(y, section):
-        return integrator.integrate_section(
-            field, y, make_args(section), section.lower, section.upper, save
-        )
+        args = make_args(section)
+
+        def run(y):
+            return integrator.integrate_section(field, y, args, section.lower, section.upper, save)
+
+        def skip(y):
+            # A zero-length section (cut points that coincide, e.g. tubes ending together)
+            # leaves the state unchanged; one field evaluation instead of the steps keeps
+            # the derivative with respect to the section's length, f(y), which every
+            # consistent Runge--Kutta scheme has at zero length.
+            length = section.upper - section.lower
+            dy = field(section.lower, y, args)
+            y1 = jtu.tree_map(lambda v, d: v + length * d, y, dy)
+            if not save:
+                return y1, None
+            ys = jtu.tree_map(
+                lambda v, d: (
+                    v[None]
+                    + (length * fractions.astype(v.dtype)).reshape((points,) + (1,) * v.ndim)
+                    * d[None]
+                ),
+                y,
+                dy,
+            )
+            return y1, ys
+
+        # Outside vmap this is a real branch; under vmap it becomes a select (both run).
+        return jax.lax.cond(section.upper > section.lower, run, skip, y)
 
     y1, ys = jax.lax.scan(body, y0, sections)
     if save:
