@@ -80,8 +80,9 @@ def parse():
     parser.add_argument(
         "--cpu-devices",
         type=int,
-        default=1,
-        help="split the host CPU into N JAX devices (solve_batch shards over them)",
+        default=os.cpu_count() or 1,
+        help="split the host CPU into N JAX devices, solve_batch runs on all of them "
+        "(default: one per core)",
     )
     parser.add_argument("--float32", action="store_true")
     parser.add_argument("--out", default="benchmark_results.json")

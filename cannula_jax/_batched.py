@@ -1,32 +1,40 @@
 r"""A throughput path for many actuations of one robot: [`solve_batch`][].
 
-`jax.vmap(solve)` is correct but slow on CPUs, for two reasons that are about how the
-work is laid out rather than how much there is (measured in `benchmarks/README.md`):
+`jax.vmap(solve)` is correct but slow on CPUs, for reasons that are about how the work is
+laid out rather than how much there is (measured in `benchmarks/README.md`):
 
-1. **Lockstep Newton.** Under `vmap` a while loop runs until its slowest element is done,
-   so the few configurations near a snap (2--3 % of random ones) drag every element to
-   `max_steps`. Here the batch runs a short masked Newton loop (`newton_steps`, about
-   twice the median count), and only the elements that did not converge, or converged to
-   an unstable equilibrium, are gathered and re-solved by [`solve`][] itself.
+1. **Lockstep Newton.** Under `vmap` a while loop runs until its slowest element is done:
+   the few configurations near a snap, which need 20--40 Newton steps or several starts
+   of the branch choice (up to 13 starts of up to 40 steps), hold every element of the
+   batch for as long. Here a chunk keeps a fixed number of *lanes* (128 on a CPU): each
+   lane holds one configuration and goes through its starts in order, one Newton step per
+   iteration; when the configuration is done (first stable equilibrium, or last start)
+   the lane takes the next one of the chunk. Every iteration is useful work in nearly
+   every lane, inside one `lax.while_loop`, with no host round trips.
 2. **Array layout.** The per-tube vectors of `solve` become `(batch, tubes)` arrays under
    `vmap`, with the few tubes as the contiguous axis, and the forward-mode Jacobian adds
    the `n` tangent directions as another short axis. Here every per-tube quantity and
-   every tangent is its own scalar in the traced code, so under `vmap` each is one
-   contiguous `(batch,)` array (structure of arrays) that XLA vectorises across
-   configurations.
+   every tangent is its own scalar in the traced code, so each is one contiguous
+   `(lanes,)` array (structure of arrays) that XLA vectorises across configurations.
+3. **Sections of zero length** (tubes ending together, e.g. all three of the paper's
+   robot) are skipped by a `lax.cond` on a flag of the whole chunk.
+4. **Starts without integration.** The rigid guess of every start comes from two `n x n`
+   coefficient matrices integrated once per configuration (`_guess_coefficients`).
 
 **Same discrete problem.** The vector field, the sections, the Runge--Kutta tableau and
-step count of [`FixedSteps`][], the torsionally rigid initial guess and the tolerances
-are those of [`solve`][], so a converged element has the same equilibrium to within the
-Newton tolerance, and the fallback makes the set of equilibria returned the one that
-`jax.vmap(solve)` returns. The Jacobian of the residual is the exact derivative of the
+step count of [`FixedSteps`][], the torsionally rigid initial guess, the starts and the
+tolerances are those of [`solve`][], so a converged element has the same equilibrium to
+within the Newton tolerance. The Jacobian of the residual is the exact derivative of the
 discrete integration: the variational equations $\dot Y = \partial_y f\,Y$, $Y =
 \partial y/\partial\zeta$, are stepped with the same tableau alongside the state (for an
 explicit Runge--Kutta method that is the derivative of the scheme itself).
 
 **Stability** is the conjugate-point test of [`Solution`][]: the focal determinant
 $\mu(\ell) = \det\partial r(\ell)/\partial\zeta$ at $\ell = 0$ and at every step end
-(the points `solve` saves), its minimum being `stability_margin` (see `_stability`).
+(the points `solve` saves), its minimum being `stability_margin` (see `_stability`). The
+variational equations of each Newton step are those of the test, so a lane knows the
+margin at its iterate for free and decides on the next start without another pass; the
+margin reported is recomputed at the root.
 """
 
 import equinox as eqx
@@ -336,55 +344,190 @@ def _prepare(robot, rotation, translation):
     return valid, rotation, translation, stacked_sections(robot, translation)
 
 
-def _guess_one(robot, rotation, translation, shift, integrator, active):
-    """The torsionally rigid first-order guess of `_shooting.rigid_guess`, at the base
-    rotation `rotation + shift` (the retry starts of `solve`'s branch choice)."""
-    _, rotation, translation, secs = _prepare(robot, rotation, translation)
-    field = _Field(robot, translation)
-    zero = jnp.zeros((), rotation.dtype)
-    n = range(field.n)
-    _, state, _ = _start(field, robot, rotation + shift, translation, [zero for _ in n])
-    end, _ = _integrate(
-        integrator, lambda t, y, sec: field.shooting(t, y, sec, rigid=True), state, secs, active
-    )
-    return jnp.stack([-end[2][i] / field.GJ[i] for i in n])
+def _guess_coefficients(robot, translation, secs, integrator, active):
+    r"""The torsionally rigid guess of `_shooting.rigid_guess` for every base rotation.
 
+    With rigid tubes $\psi_i(s) = \psi_i(0) + \phi_i(s)$, $\phi_i = \int_0^s \tau_i$, and
+    $u_{iy} = \sum_j (w_j/W)\sin(\psi_j - \psi_i)$ ($w_j = E_jI_j\kappa_j$ over the tubes
+    present, $W = \sum E_jI_j$), so the guess
+    $\zeta^{(0)}_i = \frac{1}{G_iJ_i}\int w_i\,u_{iy}\,ds$ is
 
-def _newton_one(robot, rotation, translation, zeta, steps, integrator, rtol, atol, active):
-    """At most `steps` undamped Newton steps from `zeta` (those of `optimistix.Newton`).
+    $$\zeta^{(0)}_i = \sum_j A_{ij}\sin\Delta_{ji} + B_{ij}\cos\Delta_{ji},\qquad
+    \Delta_{ji} = \psi_j(0) - \psi_i(0),$$
 
-    Newton's method is memoryless, so a run continued from where a shorter one stopped is
-    the same as one long run: the batch is solved in short passes and only the elements
-    still running are carried into the next one. Returns `(zeta, done, count)`.
+    $$A_{ij} = \int \frac{w_iw_j}{W\,G_iJ_i}\cos(\phi_j - \phi_i)\,ds,\qquad
+    B_{ij} = \int \frac{w_iw_j}{W\,G_iJ_i}\sin(\phi_j - \phi_i)\,ds .$$
+
+    $A, B$ depend on the translation only: one integration gives the guess of every start
+    of the branch choice (the same integral as the rigid field's, stepped with the same
+    tableau; without torsion the integrand is constant on a section and both are exact).
     """
-    _, rotation, translation, secs = _prepare(robot, rotation, translation)
     field = _Field(robot, translation)
     n = range(field.n)
 
-    def residual_jacobian(zeta):
-        _, state, tangents = _start(field, robot, rotation, translation, zeta)
-        (end, tangents_end), _ = _integrate(
-            integrator, field.variational, (state, tangents), secs, active
+    def f(t, y, section):
+        (c, s), _ = y
+        present, kappa, tau, length = field.precurvature(t, section)
+        norm = [jax.lax.rsqrt(c[i] ** 2 + s[i] ** 2) for i in n]
+        c = [c[i] * norm[i] for i in n]
+        s = [s[i] * norm[i] for i in n]
+        rate = [length * present[i] * tau[i] for i in n]
+        weight = [present[i] * field.EI[i] * kappa[i] for i in n]
+        total = sum(present[i] * field.EI[i] for i in n)
+        total = jnp.where(total > 0, total, jnp.ones_like(total))
+        scale = [[length * weight[i] * weight[j] / (total * field.GJ[i]) for j in n] for i in n]
+        dA = [[scale[i][j] * (c[j] * c[i] + s[j] * s[i]) for j in n] for i in n]
+        dB = [[scale[i][j] * (s[j] * c[i] - c[j] * s[i]) for j in n] for i in n]
+        return ([-s[i] * rate[i] for i in n], [c[i] * rate[i] for i in n]), (dA, dB)
+
+    zero = jnp.zeros((), translation.dtype)
+    y0 = (([zero + 1 for _ in n], [zero for _ in n]), ([[zero] * field.n] * field.n,) * 2)
+    (_, (A, B)), _ = _integrate(integrator, f, y0, secs, active)
+    return jnp.array(A), jnp.array(B)
+
+
+def _guess(robot, rotation, translation, A, B):
+    """The rigid guess at base rotation `rotation` from the coefficients `A`, `B`."""
+    psi0 = base_twist(robot, rotation, translation, jnp.zeros_like(rotation))
+    delta = psi0[None, :] - psi0[:, None]  # delta[i, j] = psi_j(0) - psi_i(0)
+    return jnp.sum(A * jnp.sin(delta) + B * jnp.cos(delta), axis=1)
+
+
+def _newton_step(robot, rotation, translation, secs, zeta, integrator, rtol, atol, active):
+    """One undamped Newton step (that of `optimistix.Newton`) from `zeta`, and the focal
+    determinant's minimum at `zeta` (the stability margin there: the variational equations
+    that give the Jacobian are those of the conjugate-point test)."""
+    field = _Field(robot, translation)
+    n = range(field.n)
+    _, state, tangents = _start(field, robot, rotation, translation, [zeta[i] for i in n])
+
+    def observe(y, margin):
+        jac = [[y[1][j][2][i] / field.GJ[i] for j in n] for i in n]
+        return jnp.minimum(margin, _det(jac))
+
+    one = jnp.ones((), zeta.dtype)
+    (end, tangents_end), margin = _integrate(
+        integrator, field.variational, (state, tangents), secs, active, observe, one
+    )
+    r, jac = _residual_jacobian(field, tangents_end, end[2])
+    delta, _ = _eliminate(jac, r)
+    new = jnp.stack([zeta[i] - delta[i] for i in n])
+    finite = jnp.all(jnp.isfinite(new))
+    small = jnp.all(jnp.stack([jnp.abs(delta[i]) < atol + rtol * jnp.abs(new[i]) for i in n]))
+    return new, small, finite, margin
+
+
+def _take(tree, index):
+    return jax.tree.map(lambda x: x[index], tree)
+
+
+def _lanes(robot, rotations, translations, real, shifts, integrator, rtol, atol, max_steps, lanes):
+    r"""Newton with the branch choice of `solve` for a chunk, on a fixed set of lanes.
+
+    Each lane holds one configuration and runs its starts in order (the rigid guess at the
+    given rotation, then at each of `shifts`), one Newton step per iteration for every lane.
+    A start ends when its step is small (converged), not finite, or after `max_steps`
+    steps; the configuration is done at its first stable equilibrium or after its last
+    start, and its lane takes the next configuration of the chunk. So every iteration does
+    useful work in (nearly) every lane: nobody waits for the slowest element, as they do in
+    `vmap` of a while loop, and there is no host round trip. Returns, per configuration, the
+    twist rates chosen (the first stable equilibrium, else the first converged), whether any
+    start converged, the start, and the Newton steps of all starts.
+    """
+    N = rotations.shape[0]
+    K = shifts.shape[0]
+    dtype = rotations.dtype
+    valid, rot, trans, secs = jax.vmap(lambda a, b: _prepare(robot, a, b))(rotations, translations)
+    valid = valid & real
+    active = jnp.any(secs.upper > secs.lower, axis=0)
+    A, B = jax.vmap(lambda b, sec: _guess_coefficients(robot, b, sec, integrator, active))(
+        trans, secs
+    )
+    order = jnp.nonzero(valid, size=N, fill_value=N)[0]
+    todo = jnp.sum(valid)
+
+    def guesses(e, k):
+        e = jnp.minimum(e, N - 1)
+        return jax.vmap(lambda a, b, s, Ae, Be: _guess(robot, a + s, b, Ae, Be))(
+            rot[e], trans[e], shifts[k], A[e], B[e]
         )
-        return _residual_jacobian(field, tangents_end, end[2])
+
+    def fetch(slot):
+        return jnp.where(slot < todo, order[jnp.minimum(slot, N - 1)], N)
+
+    newton = jax.vmap(
+        lambda a, b, sec, z: _newton_step(robot, a, b, sec, z, integrator, rtol, atol, active)
+    )
+    slots = jnp.arange(lanes)
+    e = fetch(slots)
+    zero_i = jnp.zeros(lanes, int)
+    lane = dict(
+        e=e,
+        k=zero_i,
+        it=zero_i,
+        zeta=guesses(e, zero_i),
+        best=jnp.zeros((lanes, rotations.shape[1]), dtype),
+        kind=zero_i,  # 0 nothing converged yet, 1 converged but unstable, 2 stable
+        start=zero_i,
+        count=zero_i,
+    )
+    record = dict(
+        best=jnp.zeros_like(rotations),
+        kind=jnp.zeros(N, int),
+        start=jnp.zeros(N, int),
+        count=jnp.zeros(N, int),
+    )
+    carry0 = (lane, record, jnp.minimum(lanes, todo))
 
     def cond(carry):
-        k, _, done, _ = carry
-        return (k < steps) & ~done
+        return jnp.any(carry[0]["e"] < N)
 
     def body(carry):
-        k, zeta, done, count = carry
-        r, jac = residual_jacobian(zeta)
-        delta, _ = _eliminate(jac, r)
-        new = [zeta[i] - delta[i] for i in n]
-        finite = jnp.all(jnp.isfinite(jnp.stack(new)))
-        small = jnp.all(jnp.stack([jnp.abs(delta[i]) < atol + rtol * jnp.abs(new[i]) for i in n]))
-        zeta = [jnp.where(done, zeta[i], new[i]) for i in n]
-        return k + 1, zeta, done | small | ~finite, count + jnp.where(done, 0, 1)
+        lane, record, next_slot = carry
+        e = lane["e"]
+        busy = e < N
+        ec = jnp.minimum(e, N - 1)
+        new, small, finite, margin = newton(rot[ec], trans[ec], _take(secs, ec), lane["zeta"])
+        it = lane["it"] + 1
+        count = lane["count"] + busy
+        converged = small & finite
+        job_end = busy & (converged | ~finite | (it >= max_steps))
+        stable = job_end & converged & (margin > 0)
+        first = job_end & converged & ~(margin > 0) & (lane["kind"] == 0)
+        keep = stable | first
+        best = jnp.where(keep[:, None], new, lane["best"])
+        kind = jnp.where(stable, 2, jnp.where(first, 1, lane["kind"]))
+        start = jnp.where(keep, lane["k"], lane["start"])
+        done = job_end & (stable | (lane["k"] >= K - 1))
+        # Finished configurations leave their record (each is in one lane at a time).
+        index = jnp.where(done, e, N)
+        record = dict(
+            best=record["best"].at[index].set(best, mode="drop"),
+            kind=record["kind"].at[index].set(kind, mode="drop"),
+            start=record["start"].at[index].set(start, mode="drop"),
+            count=record["count"].at[index].set(count, mode="drop"),
+        )
+        # Free lanes take the next configurations; the others go on or take their next start.
+        free = done | ~busy
+        slot = next_slot + jnp.cumsum(free) - 1
+        e = jnp.where(free, fetch(slot), e)
+        k = jnp.where(free, 0, jnp.where(job_end, lane["k"] + 1, lane["k"]))
+        restart = free | job_end
+        zeta = jnp.where(restart[:, None], guesses(e, k), new)
+        lane = dict(
+            e=e,
+            k=k,
+            it=jnp.where(restart, 0, it),
+            zeta=zeta,
+            best=best,
+            kind=jnp.where(free, 0, kind),
+            start=jnp.where(free, 0, start),
+            count=jnp.where(free, 0, count),
+        )
+        return lane, record, next_slot + jnp.sum(free)
 
-    init = (jnp.zeros((), int), [zeta[i] for i in n], jnp.zeros((), bool), jnp.zeros((), int))
-    _, zeta, done, count = jax.lax.while_loop(cond, body, init)
-    return jnp.stack(zeta), done, count
+    _, record, _ = jax.lax.while_loop(cond, body, carry0)
+    return record["best"], record["kind"] > 0, record["start"], record["count"], active
 
 
 def _final_one(robot, rotation, translation, zeta, done, count, integrator, rtol, atol, active):
@@ -434,113 +577,37 @@ def _final_one(robot, rotation, translation, zeta, done, count, integrator, rtol
     )
 
 
-def _active(robot, rotations, translations):
-    """Which sections have non-zero length in some element of the batch (not batched)."""
-    secs = jax.vmap(lambda a, b: _prepare(robot, a, b)[3])(rotations, translations)
-    return jnp.any(secs.upper > secs.lower, axis=0)
-
-
-@eqx.filter_jit
-def _guess_batch(robot, rotations, translations, shift, integrator):
-    active = _active(robot, rotations, translations)
-    return jax.vmap(lambda a, b: _guess_one(robot, a, b, shift, integrator, active))(
-        rotations, translations
+def _chunk(robot, rotations, translations, real, shifts, integrator, rtol, atol, max_steps, lanes):
+    """Solve one chunk: the lanes' Newton and branch choice, then the tip, energy and the
+    exact stability margin at every root (dense over the chunk)."""
+    zeta, done, start, count, active = _lanes(
+        robot, rotations, translations, real, shifts, integrator, rtol, atol, max_steps, lanes
     )
-
-
-@eqx.filter_jit
-def _newton_batch(robot, rotations, translations, zeta, steps, integrator, rtol, atol):
-    active = _active(robot, rotations, translations)
-    return jax.vmap(
-        lambda a, b, z: _newton_one(robot, a, b, z, steps, integrator, rtol, atol, active)
-    )(rotations, translations, zeta)
-
-
-@eqx.filter_jit
-def _final_batch(robot, rotations, translations, zeta, done, count, integrator, rtol, atol):
-    active = _active(robot, rotations, translations)
-    return jax.vmap(
+    out = jax.vmap(
         lambda a, b, z, d, c: _final_one(robot, a, b, z, d, c, integrator, rtol, atol, active)
     )(rotations, translations, zeta, done, count)
+    return eqx.tree_at(lambda t: t.start, out, start)
 
 
 @eqx.filter_jit
-def _merge(full, part, index, take):
-    """`full[index] = where(take, part, full[index])`, row by row (fixed shapes)."""
-
-    def merge(f, p):
-        keep = take.reshape(take.shape + (1,) * (p.ndim - 1))
-        return f.at[index].set(jnp.where(keep, p, f[index]))
-
-    return jax.tree.map(merge, full, part)
-
-
-def _groups(index: np.ndarray, size: int):
-    """`index` in groups of exactly `size`, the last one padded by repeating its first entry
-    (repeats do the same work twice and write the same values)."""
-    for k in range(0, index.size, size):
-        part = index[k : k + size]
-        yield np.concatenate([part, np.full(size - part.size, part[0])])
-
-
-class _Runner:
-    """The host-side loop of `solve_batch` for one robot and one set of options."""
-
-    def __init__(self, robot, integrator, rtol, atol, newton_steps, max_steps, bucket):
-        self.robot, self.integrator = robot, integrator
-        self.rtol, self.atol = rtol, atol
-        self.newton_steps, self.max_steps, self.bucket = newton_steps, max_steps, bucket
-
-    def solve(self, a, b, shift):
-        """Newton from the rigid guess at `rotation + shift`: `newton_steps` for all, then
-        the rest of `max_steps` for the elements still running, gathered."""
-        robot, integ, rtol, atol = self.robot, self.integrator, self.rtol, self.atol
-        zeta = _guess_batch(robot, a, b, shift, integ)
-        first = jnp.asarray(min(self.newton_steps, self.max_steps))
-        zeta, done, count = _newton_batch(robot, a, b, zeta, first, integ, rtol, atol)
-        rest = self.max_steps - min(self.newton_steps, self.max_steps)
-        running = np.flatnonzero(~np.asarray(done))
-        if rest > 0 and running.size:
-            for g in _groups(running, self.bucket):
-                z, d, c = _newton_batch(
-                    robot, a[g], b[g], zeta[g], jnp.asarray(rest), integ, rtol, atol
-                )
-                take = jnp.ones(g.shape, bool)
-                zeta, done, count = _merge(
-                    (zeta, done, count), (z, d, count[g] + c), jnp.asarray(g), take
-                )
-        return _final_batch(robot, a, b, zeta, done, count, integ, rtol, atol)
-
-    def solve_stable(self, a, b, shifts, valid_rows):
-        """`solve`'s branch choice: the first start whose equilibrium is stable, else the
-        first that converged (see `_solve._choose_branch`)."""
-        best = self.solve(a, b, jnp.zeros(a.shape[1], a.dtype))
-        ok = np.array(best.converged)
-        good = ok & np.array(best.stable)
-        valid = np.asarray(best.result != RESULTS.invalid_actuation) & valid_rows
-        for k, shift in enumerate(shifts, start=1):
-            pending = np.flatnonzero(valid & ~good)
-            if not pending.size:
-                break
-            for g in _groups(pending, self.bucket):
-                trial = self.solve(a[g], b[g], jnp.asarray(shift, a.dtype))
-                trial = eqx.tree_at(lambda t: t.start, trial, jnp.full(g.shape, k))
-                conv = np.asarray(trial.converged)
-                stab = conv & np.asarray(trial.stable)
-                take = conv & (stab | ~ok[g])
-                best = _merge(best, trial, jnp.asarray(g), jnp.asarray(take))
-                ok[g] |= conv
-                good[g] |= stab
-        return best
+def _solve_chunk(robot, rotations, translations, real, shifts, integrator, options, mesh):
+    rtol, atol, max_steps, lanes = options
+    run = lambda a, b, r: _chunk(  # noqa: E731
+        robot, a, b, r, shifts, integrator, rtol, atol, max_steps, lanes
+    )
+    if mesh is None:
+        return run(rotations, translations, real)
+    # One independent set of lanes per device, each on its slice of the chunk.
+    spec = jax.sharding.PartitionSpec("batch")
+    return jax.shard_map(
+        run, mesh=mesh, in_specs=(spec, spec, spec), out_specs=spec, check_vma=False
+    )(rotations, translations, real)
 
 
 def _place(tree, sharding):
     if sharding is None:
         return tree
-    return jax.tree.map(
-        lambda x: jax.device_put(x, sharding) if eqx.is_array(x) else x,
-        tree,
-    )
+    return jax.tree.map(lambda x: jax.device_put(x, sharding) if eqx.is_array(x) else x, tree)
 
 
 def solve_batch(
@@ -551,21 +618,21 @@ def solve_batch(
     integrator: FixedSteps = FixedSteps(),
     rtol: float | None = None,
     atol: float | None = None,
-    newton_steps: int = 12,
     max_steps: int = 40,
     branch: str = "stable",
-    chunk_size: int = 1024,
+    chunk_size: int = 16384,
+    lanes: int | None = None,
     devices=None,
     progress: bool = False,
     progress_label: str = "solve_batch",
 ) -> BatchSolution:
     r"""Solve many actuations of one robot; the fast path for workspaces and benchmarks.
 
-    Gives the same equilibria as `jax.vmap(cj.solve)` (same discretisation, tolerances,
-    initial guess and branch choice), several times faster: a masked Newton loop of at
-    most `newton_steps` steps in a structure-of-arrays layout, then [`solve`][] on the
-    elements that need more (not converged, or unstable with `branch="stable"`). See the
-    module docstring for why, and `benchmarks/README.md` for figures.
+    Gives the equilibria of `jax.vmap(cj.solve)` (same discretisation, tolerances, rigid
+    initial guess, starts and branch choice), many times faster: each compiled chunk keeps
+    a fixed number of *lanes* busy, each lane running Newton on one configuration, its
+    starts in order, and taking the next configuration when it is done, all in a
+    structure-of-arrays layout. See the module docstring and `benchmarks/README.md`.
 
     **Arguments:**
 
@@ -574,19 +641,21 @@ def solve_batch(
       `None` for all zero (or one `(n,)` row for every element).
     - `integrator`: a [`FixedSteps`][] (the default chooses its steps from the robot as
       in [`solve`][]).
-    - `rtol`, `atol`, `max_steps`, `branch`: as in [`solve`][] (`max_steps` and `branch`
-      are used by the fallback).
-    - `newton_steps`: Newton steps in the fast pass before an element falls back.
-    - `chunk_size`: configurations per compiled call (memory stays bounded; the last
-      chunk is padded, so one compilation serves every batch size).
-    - `devices`: devices to shard each chunk over (`jax.sharding.NamedSharding` on a 1-D
-      mesh); default all local devices of the default backend. With one device nothing
-      is sharded. `chunk_size` is rounded up to a multiple of their number.
+    - `rtol`, `atol`, `max_steps`, `branch`: as in [`solve`][] (`max_steps` Newton steps
+      per start).
+    - `chunk_size`: configurations per compiled call (memory stays bounded by it; the
+      last chunk is padded, so one compilation serves every batch size).
+    - `lanes`: configurations in flight at once per device (default 128 on a CPU, the
+      whole slice on an accelerator). More lanes mean longer vectors; fewer mean less
+      work wasted while the chunk's last configurations finish.
+    - `devices`: devices to split each chunk over (`jax.shard_map` on a 1-D mesh: each
+      device runs its own lanes on its slice); default all local devices of the default
+      backend. `chunk_size` is rounded up to a multiple of their number.
     - `progress`: show a progress bar (tqdm, in solves, updated once per chunk);
       `progress_label` is its description.
 
-    **Returns:** a [`BatchSolution`][] (NumPy-backed JAX arrays on the host side of the
-    loop; read `converged` and `result` per element, nothing is raised).
+    **Returns:** a [`BatchSolution`][] (read `converged` and `result` per element, nothing
+    is raised).
 
     This is a host-side loop over compiled chunks: call it outside `jit`, and use
     [`solve`][] (under `vmap`) for derivatives.
@@ -601,8 +670,8 @@ def solve_batch(
         )
     if branch not in ("stable", "nearest"):
         raise ValueError(f"solve_batch: `branch` must be 'stable' or 'nearest'; got {branch!r}.")
-    if int(newton_steps) < 1 or int(chunk_size) < 1:
-        raise ValueError("solve_batch: `newton_steps` and `chunk_size` must be >= 1.")
+    if int(max_steps) < 1 or int(chunk_size) < 1 or (lanes is not None and int(lanes) < 1):
+        raise ValueError("solve_batch: `max_steps`, `chunk_size` and `lanes` must be >= 1.")
     n = robot.num_tubes
     dtype = jnp.result_type(float)
     rotations = np.asarray(rotations, dtype=dtype)
@@ -623,31 +692,33 @@ def solve_batch(
             f"or ({n},); got shape {translations.shape}."
         )
     integrator = integrator.for_robot(robot)
-    from ._solve import _default_tolerance
+    from ._solve import _default_tolerance, retry_shifts
 
     rtol = _default_tolerance(dtype) if rtol is None else float(rtol)
     atol = _default_tolerance(dtype) if atol is None else float(atol)
 
     devices = list(jax.local_devices() if devices is None else devices)
-    sharding = None
+    mesh = sharding = None
     if len(devices) > 1:
         mesh = jax.sharding.Mesh(
             np.asarray(devices), ("batch",), axis_types=(jax.sharding.AxisType.Auto,)
         )
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
-        replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-        robot = _place(robot, replicated)
+        robot = _place(robot, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
     chunk = int(min(chunk_size, max(batch, 1)))
     chunk = -(-chunk // len(devices)) * len(devices)
-    # Elements that need more Newton steps or another start are gathered into groups of a
-    # fixed size (one compilation), padded by repetition.
-    bucket = chunk if chunk <= 256 else -(-chunk // 8)
-    bucket = -(-bucket // len(devices)) * len(devices)
+    per_device = chunk // len(devices)
+    if lanes is None:
+        # Measured on 2 CPU cores (benchmarks/README.md): past ~128 lanes an iteration costs
+        # more per lane and the chunk's last iterations waste more; a GPU wants them all.
+        lanes = 128 if devices[0].platform == "cpu" else per_device
+    lanes = int(min(per_device, lanes))
 
-    runner = _Runner(robot, integrator, rtol, atol, int(newton_steps), int(max_steps), bucket)
-    from ._solve import retry_shifts
-
-    shifts = retry_shifts(n, dtype) if branch == "stable" else np.zeros((0, n), dtype)
+    shifts = np.zeros((1, n), dtype)
+    if branch == "stable":
+        shifts = np.concatenate([shifts, retry_shifts(n, dtype)])
+    shifts = jnp.asarray(shifts)
+    options = (rtol, atol, int(max_steps), lanes)
     from tqdm.auto import tqdm
 
     pieces = []
@@ -657,7 +728,8 @@ def solve_batch(
             index = np.minimum(np.arange(start, start + chunk), max(batch - 1, 0))
             a = _place(jnp.asarray(rotations[index]), sharding)
             b = _place(jnp.asarray(translations[index]), sharding)
-            out = runner.solve_stable(a, b, shifts, np.arange(chunk) < count)
+            real = _place(jnp.asarray(np.arange(chunk) < count), sharding)
+            out = _solve_chunk(robot, a, b, real, shifts, integrator, options, mesh)
             pieces.append(jax.tree.map(lambda x, m=count: x[:m], out))
             bar.update(max(count, 0))
     return jax.tree.map(lambda *x: jnp.concatenate(x)[:batch], *pieces)

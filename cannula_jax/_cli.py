@@ -31,6 +31,15 @@ STEPS = 32
 
 
 def _enable_x64() -> None:
+    import os
+
+    # One XLA device per core, so that `cannula workspace` (`solve_batch`) runs on every
+    # core of a CPU host. XLA reads the flag when its backend starts, which is after this
+    # (nothing has been computed yet); a flag the user set is left alone.
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        count = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+        os.environ["XLA_FLAGS"] = f"{flags} {count}".strip()
     import jax
 
     jax.config.update("jax_enable_x64", True)

@@ -58,8 +58,9 @@ def test_solve_batch_newton_jacobian_is_the_derivative_of_the_residual(test_robo
 
     def residual_and_jacobian(zeta):
         _, state, tangents = b._start(field, test_robot, rotation, translation, list(zeta))
+        active = jnp.ones(secs.lower.shape, bool)
         (end, tangents_end), _ = b._integrate(
-            integrator, field.variational, (state, tangents), secs
+            integrator, field.variational, (state, tangents), secs, active
         )
         r, J = b._residual_jacobian(field, tangents_end, end[2])
         return jnp.stack(r), jnp.array([[x for x in row] for row in J])
@@ -71,3 +72,47 @@ def test_solve_batch_newton_jacobian_is_the_derivative_of_the_residual(test_robo
     # and the residual is the one solve uses
     args = (test_robot, rotation, translation, integrator, secs)
     assert_close("residual", r, _shooting.residual(zeta, args), atol=1e-12)
+
+
+def test_rigid_guess_of_every_start_from_two_coefficient_matrices(test_robot):
+    # The torsionally rigid guess is sum_j A_ij sin(psi_j - psi_i) + B_ij cos(...) at the base;
+    # it must equal the rigid field integrated by `solve` (exactly without torsion, to the
+    # integration error with a helix), at any base rotation.
+    from cannula_jax import _batched as b, _shooting
+
+    helix = cj.Robot(
+        [
+            cj.Tube(
+                outer_diameter=0.9e-3,
+                inner_diameter=0.7e-3,
+                youngs_modulus=60e9,
+                poisson_ratio=0.33,
+                length=0.2,
+                precurvature=cj.Helix(curvature=12.0, torsion=5.0, start=0.12),
+            ),
+            cj.Tube(
+                outer_diameter=1.3e-3,
+                inner_diameter=1.1e-3,
+                youngs_modulus=60e9,
+                poisson_ratio=0.33,
+                length=0.14,
+                precurvature=cj.Arc(curvature=8.0, start=0.09),
+            ),
+        ]
+    )
+    cases = [
+        (test_robot, cj.examples.TEST_ROBOT_TRANSLATION, cj.FixedSteps(), 1e-12),
+        (helix, np.array([-0.05, -0.02]), cj.FixedSteps(steps=48), 1e-9),
+    ]
+    rng = np.random.default_rng(0)
+    for robot, translation, integrator, tol in cases:
+        integrator = integrator.for_robot(robot)
+        translation = jnp.asarray(translation)
+        secs = _shooting.stacked_sections(robot, translation)
+        active = jnp.ones(secs.lower.shape, bool)
+        A, B = b._guess_coefficients(robot, translation, secs, integrator, active)
+        for rotation in rng.uniform(-np.pi, np.pi, (4, robot.num_tubes)):
+            rotation = jnp.asarray(rotation)
+            expected = _shooting.rigid_guess(robot, rotation, translation, integrator, secs)
+            got = b._guess(robot, rotation, translation, A, B)
+            assert_close("rigid guess", got, expected, atol=tol * float(jnp.max(jnp.abs(expected))))
