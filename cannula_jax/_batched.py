@@ -446,11 +446,13 @@ def _lanes(robot, rotations, translations, real, shifts, integrator, rtol, atol,
     order = jnp.nonzero(valid, size=N, fill_value=N)[0]
     todo = jnp.sum(valid)
 
+    # The guesses of every start, (N, K, n): cheaper up front than per lane and iteration.
+    table = jax.vmap(
+        lambda a, b, Ae, Be: jax.vmap(lambda s: _guess(robot, a + s, b, Ae, Be))(shifts)
+    )(rot, trans, A, B)
+
     def guesses(e, k):
-        e = jnp.minimum(e, N - 1)
-        return jax.vmap(lambda a, b, s, Ae, Be: _guess(robot, a + s, b, Ae, Be))(
-            rot[e], trans[e], shifts[k], A[e], B[e]
-        )
+        return table[jnp.minimum(e, N - 1), k]
 
     def fetch(slot):
         return jnp.where(slot < todo, order[jnp.minimum(slot, N - 1)], N)
