@@ -647,9 +647,10 @@ def solve_batch(
       per start).
     - `chunk_size`: configurations per compiled call (memory stays bounded by it; the
       last chunk is padded, so one compilation serves every batch size).
-    - `lanes`: configurations in flight at once per device (default 128 on a CPU, the
-      whole slice on an accelerator). More lanes mean longer vectors; fewer mean less
-      work wasted while the chunk's last configurations finish.
+    - `lanes`: configurations in flight at once per device (default on a CPU: a 32nd of
+      the slice, between 16 and 128; the whole slice on an accelerator). More lanes mean
+      longer vectors; fewer mean less work wasted while the chunk's last configurations
+      finish.
     - `devices`: devices to split each chunk over (`jax.shard_map` on a 1-D mesh: each
       device runs its own lanes on its slice); default all local devices of the default
       backend. `chunk_size` is rounded up to a multiple of their number.
@@ -712,8 +713,9 @@ def solve_batch(
     per_device = chunk // len(devices)
     if lanes is None:
         # Measured on 2 CPU cores (benchmarks/README.md): past ~128 lanes an iteration costs
-        # more per lane and the chunk's last iterations waste more; a GPU wants them all.
-        lanes = 128 if devices[0].platform == "cpu" else per_device
+        # hardly less per lane, and a slice of fewer than ~32 configurations per lane spends
+        # much of its time waiting for its slowest one; a GPU wants them all.
+        lanes = min(128, max(16, per_device // 32)) if devices[0].platform == "cpu" else per_device
     lanes = int(min(per_device, lanes))
 
     shifts = np.zeros((1, n), dtype)
