@@ -102,6 +102,7 @@ def run(args, size):
         print(f"\n== {title} ==", flush=True)
         res = case(robot, base_translation, spread, fixed_rotation, size, args.seed)
         res["title"] = title
+        res["fresh_process_memory"] = fresh_process_memory(key, max(size["batches"]), args.seed)
         report["cases"][key] = res
         table(res)
         if key == ("staggered" if "staggered" in size["cases"] else size["cases"][0]):
@@ -110,6 +111,65 @@ def run(args, size):
     plot(wp_data, args.plot)
     report["peak_rss_mb"] = peak_rss_mb()
     return report
+
+
+MEMORY_SCRIPT = """
+import json, resource, sys
+import jax
+jax.config.update("jax_enable_x64", sys.argv[3] == "float64")
+import numpy as np
+import cannula_jax as cj
+from benchmarks import suite
+_, robot, base, spread, _ = suite.cases()[sys.argv[1]]
+a, b = suite.actuations(robot, base, spread, int(sys.argv[2]), int(sys.argv[4]))
+def peak_mb():
+    # VmHWM belongs to this process image; ru_maxrss can carry the parent's over exec.
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+before = peak_mb()
+out = jax.block_until_ready(cj.solve_batch(robot, a, b))
+row = dict(
+    batch=int(sys.argv[2]),
+    peak_rss_mb=peak_mb(),
+    rss_before_solve_mb=before,
+    converged=float(np.mean(out.converged)),
+)
+try:
+    stats = jax.devices()[0].memory_stats() or {}
+    if "peak_bytes_in_use" in stats:
+        row["device_peak_mb"] = stats["peak_bytes_in_use"] / 2**20
+except Exception:
+    pass
+print(json.dumps(row))
+"""
+
+
+def fresh_process_memory(key, count, seed):
+    """Peak memory of `solve_batch` on `count` configurations in a process of its own (the
+    main process's high-water mark includes every program compiled before)."""
+    import json
+    import os
+    import pathlib
+    import subprocess
+    import sys
+
+    dtype = "float64" if jnp.result_type(float) == jnp.float64 else "float32"
+    root = pathlib.Path(__file__).resolve().parent.parent
+    done = subprocess.run(
+        [sys.executable, "-c", MEMORY_SCRIPT, key, str(count), dtype, str(seed)],
+        cwd=root,
+        env=dict(os.environ),
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 def case(robot, base_translation, spread, fixed_rotation, size, seed):
@@ -382,6 +442,16 @@ def table(res):
                 name.replace("_", " "),
                 f"{b['median_ms']:.1f} ms/solve, agree {b['agree_within_1um']}/{b['configs']}"
                 f" (max diff {b['max_tip_diff_m']:.1e} m)",
+            )
+        )
+    if "fresh_process_memory" in res:
+        m = res["fresh_process_memory"]
+        device = f", device peak {m['device_peak_mb']:.0f} MB" if "device_peak_mb" in m else ""
+        rows.append(
+            (
+                f"peak RSS, solve_batch {m['batch']} alone",
+                f"{m['peak_rss_mb']:.0f} MB (before the solve {m['rss_before_solve_mb']:.0f} MB)"
+                + device,
             )
         )
     rows += [
