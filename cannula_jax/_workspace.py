@@ -7,14 +7,14 @@ are tip quantities only, so memory stays bounded by one chunk whatever `n_sample
 With an integrator other than [`FixedSteps`][], solve options that `solve_batch` does not
 take, or several processes, each chunk is one compiled `vmap(solve)` instead.
 
-**Devices.** Each chunk is laid out along a one-axis mesh of `devices` with
-`jax.sharding.NamedSharding(mesh, PartitionSpec("batch"))` and the compiled function is
-partitioned by XLA (GSPMD): each device solves its slice, nothing is communicated (the
-solves are independent). The mesh axis is `AxisType.Auto`: explicit axes are not
-supported inside lineax's linear solves. The same code runs across hosts: after
-`jax.distributed.initialize()` on every process, `devices=jax.devices()` is the global
-device list, every process builds the same (deterministic) chunk, contributes the rows of
-its own devices (`jax.make_array_from_callback`) and receives the whole result
+**Devices.** In one process, [`solve_batch`][] splits each chunk over `devices` with
+`jax.shard_map` (each device runs its own Newton lanes on its slice; nothing is
+communicated). Across processes, after `jax.distributed.initialize()` on every process,
+`devices=jax.devices()` is the global device list and each chunk is one compiled
+`vmap(solve)` laid out with `jax.sharding.NamedSharding(mesh, PartitionSpec("batch"))` on
+an `AxisType.Auto` mesh (explicit axes are not supported inside lineax's linear solves) and
+partitioned by XLA: every process builds the same (deterministic) chunk, contributes the
+rows of its own devices (`jax.make_array_from_callback`) and receives the whole result
 (`multihost_utils.process_allgather`).
 """
 
