@@ -143,6 +143,7 @@ def test_invalid_actuation_is_rejected_with_the_tube_named(test_robot):
         cj.tip_jacobian(test_robot, jnp.zeros(2), jnp.zeros(3))
 
 
+@pytest.mark.slow  # vmap == loop is tested for solve (test_api); IK vmaps tip_jacobian
 def test_vmap_of_tip_jacobian_matches_a_python_loop(test_robot):
     rotations = jnp.array([[0.4, -1.3, 2.0], [0.1, 0.2, 0.3], [0.1, 0.2, 0.3]])
     translations = jnp.array([[-0.12, -0.10, -0.08], [-0.15, -0.11, -0.07], [-0.05, -0.1, -0.08]])

@@ -114,7 +114,8 @@ def test_workspace_matches_single_solves(test_robot, small_workspace):
 
 
 def test_bad_elements_are_flagged_and_the_others_unchanged(test_robot):
-    rotation, translation = cj.sample_actuations(test_robot, 6, seed=11)
+    # 16 samples in chunks of 16: the program compiled for the fixture's chunks serves.
+    rotation, translation = cj.sample_actuations(test_robot, 16, seed=11)
     good = cj.solve_many(
         test_robot, rotation, translation, chunk_size=16, progress=False, branch="nearest"
     )
@@ -128,7 +129,7 @@ def test_bad_elements_are_flagged_and_the_others_unchanged(test_robot):
     assert out["result"][1] == invalid and out["result"][4] == invalid
     assert not out["converged"][1] and not out["converged"][4]
     assert np.all(np.isnan(out["tip_position"][[1, 4]]))
-    for k in (0, 2, 3, 5):
+    for k in sorted(set(range(16)) - {1, 4}):
         assert out["converged"][k] == good["converged"][k]
         assert_close("tip_position", out["tip_position"][k], good["tip_position"][k], atol=0)
 
