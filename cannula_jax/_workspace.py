@@ -212,18 +212,8 @@ def _solve_many_batched(
         progress_label="workspace",
         **options,
     )
-    fields = dict(
-        tip_position=out.tip_position,
-        tip_rotation=out.tip_rotation,
-        converged=out.converged,
-        stable=out.stable,
-        stability_margin=out.stability_margin,
-        result=out.result._value,
-        base_torque=out.base_torque,
-        energy=out.energy,
-        num_steps=out.num_steps,
-    )
-    return {k: np.asarray(v) for k, v in fields.items()}
+    # A BatchSolution has the tip fields of a Solution under the same names.
+    return {k: np.asarray(v) for k, v in _tip_quantities(out).items()}
 
 
 def workspace(

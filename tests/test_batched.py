@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import assert_close
+from helpers import assert_close, tube
 
 import cannula_jax as cj
 
@@ -82,22 +82,10 @@ def test_rigid_guess_of_every_start_from_two_coefficient_matrices(test_robot):
 
     helix = cj.Robot(
         [
-            cj.Tube(
-                outer_diameter=0.9e-3,
-                inner_diameter=0.7e-3,
-                youngs_modulus=60e9,
-                poisson_ratio=0.33,
-                length=0.2,
-                precurvature=cj.Helix(curvature=12.0, torsion=5.0, start=0.12),
+            tube(
+                0.9e-3, 0.7e-3, 60e9, 0.33, 0.2, cj.Helix(curvature=12.0, torsion=5.0, start=0.12)
             ),
-            cj.Tube(
-                outer_diameter=1.3e-3,
-                inner_diameter=1.1e-3,
-                youngs_modulus=60e9,
-                poisson_ratio=0.33,
-                length=0.14,
-                precurvature=cj.Arc(curvature=8.0, start=0.09),
-            ),
+            tube(1.3e-3, 1.1e-3, 60e9, 0.33, 0.14, cj.Arc(curvature=8.0, start=0.09)),
         ]
     )
     cases = [
