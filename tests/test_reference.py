@@ -7,7 +7,8 @@ from helpers import reference_cases, reference_robot
 
 import cannula_jax as cj
 
-CASES = [c for c in reference_cases() if not any(c["inputs"]["tip_force_N"])]
+# Loaded cases (tip force, tip moment or gravity) are tagged; the unloaded solver skips them.
+CASES = [c for c in reference_cases() if "loaded" not in c["tags"]]
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c["name"] for c in CASES])
