@@ -216,3 +216,197 @@ def collocation(robot, rotation, translation, tol=1e-8, nodes=41):
     out = scipy.integrate.solve_bvp(rhs, bc, t, guess, tol=tol, max_nodes=20000)
     tip = out.sol(1.0)[(S - 1) * D + 2 * n : (S - 1) * D + 2 * n + 3]
     return tip, out.sol(0.0)[n : 2 * n], bool(out.success)
+
+
+# --- External loads ---------------------------------------------------------------------------
+
+
+class LoadedModel(Model):
+    """`Model` plus the loads: a world-frame tip force and moment and the tubes' weight."""
+
+    def __init__(self, robot, translation, tip_force, tip_moment, gravity, densities):
+        super().__init__(robot, translation)
+        self.F = np.zeros(3) if tip_force is None else np.asarray(tip_force, float)
+        self.M = np.zeros(3) if tip_moment is None else np.asarray(tip_moment, float)
+        g = np.zeros(3) if gravity is None else np.asarray(gravity, float)
+        if densities is None:
+            if np.any(g):
+                raise ValueError("gravity needs the tubes' densities (kg/m^3)")
+            densities = np.zeros(self.n)
+        od = np.array([float(t.outer_diameter) for t in robot.tubes])
+        id_ = np.array([float(t.inner_diameter) for t in robot.tubes])
+        area = np.pi / 4 * (od**2 - id_**2)
+        self.q = np.outer(np.asarray(densities, float) * area, g)  # (n, 3) N/m, world frame
+        # Residuals and bending unknowns are scaled to curvatures (1/m), like the twist rates.
+        self.EI_scale = self.EI.sum()
+
+    def force(self, s):
+        """Internal force n(s), world frame: the tip force plus the weight distal to s (the
+        line loads are dead loads, so no integration is needed)."""
+        return self.F + np.clip(self.tips - s, 0.0, None) @ self.q
+
+    def loaded_rhs(self, s, y, present, kappa, tau, guess=False):
+        """d/ds of y = (psi, m_i, p, R, m, energy).
+
+        With `guess`, the shape is that of the unloaded, torsionally rigid robot (the load
+        moment m is only accumulated along it), which gives the first guess of the shooting.
+        """
+        n = self.n
+        psi, mt = y[:n], y[n : 2 * n]
+        R = y[2 * n + 3 : 2 * n + 12].reshape(3, 3)
+        m = y[2 * n + 12 : 2 * n + 15]
+        EI = self.EI * present
+        total = EI.sum()
+        theta = psi - psi[0]  # tube i's frame is R Rz(theta_i)
+        c, sn = np.cos(theta), np.sin(theta)
+        bend = np.zeros(2) if guess else R[:, :2].T @ m  # (R^T m)_xy
+        # Moment balance of the bundle in the innermost tube's frame:
+        # sum_i Rz(theta_i) EI_i (u_i - u*_i)_xy = (R^T m)_xy.
+        u1x = (bend[0] + np.sum(EI * kappa * c)) / total
+        u1y = (bend[1] + np.sum(EI * kappa * sn)) / total
+        uix = c * u1x + sn * u1y  # u_i,xy = Rz(theta_i)^T u_1,xy
+        uiy = -sn * u1x + c * u1y
+        strain = 0.0 if guess else mt / self.GJ
+        dpsi = present * (tau + strain)
+        # Contact forces between the tubes are normal (no friction), so they carry no axial
+        # moment: each tube's torsion is driven by its own bending only.
+        dmt = -EI * kappa * uiy
+        u = np.array([u1x, u1y, dpsi[0]])
+        hat = np.array([[0, -u[2], u[1]], [u[2], 0, -u[0]], [-u[1], u[0], 0]])
+        dm = -np.cross(R[:, 2], self.force(s))
+        denergy = 0.5 * np.sum(EI * ((uix - kappa) ** 2 + uiy**2) + present * mt**2 / self.GJ)
+        return np.concatenate([dpsi, dmt, R[:, 2], (R @ hat).ravel(), dm, [denergy]])
+
+
+def _integrate_sampled(model, y0, rhs, tol, at=None):
+    """`_integrate`, also returning the state at the arc lengths `at` (sorted, in [0, l_1])."""
+    y = y0
+    at = np.zeros(0) if at is None else np.asarray(at, float)
+    samples = np.full((at.size, y0.size), np.nan)
+    samples[at == 0.0] = y0
+    for lo, up in zip(model.cuts[:-1], model.cuts[1:]):
+        if up - lo <= 0:
+            continue
+        present, kappa, tau = model.precurvature(0.5 * (lo + up))
+        inside = (at > lo) & (at <= up)
+        out = scipy.integrate.solve_ivp(
+            lambda s, y: rhs(s, y, present, kappa, tau),
+            (lo, up),
+            y,
+            method="DOP853",
+            rtol=tol,
+            atol=tol,
+            dense_output=bool(inside.any()),
+        )
+        if inside.any():
+            samples[inside] = out.sol(at[inside]).T
+        y = out.y[:, -1]
+    return y, samples
+
+
+def shooting_loaded(
+    robot,
+    rotation,
+    translation,
+    *,
+    tip_force=None,
+    tip_moment=None,
+    gravity=None,
+    densities=None,
+    tol=1e-10,
+    guess=None,
+    at=None,
+):
+    """The loaded equilibrium by solve_ivp (DOP853, section by section) + root (hybr).
+
+    **Arguments:**
+
+    - `robot`, `rotation` ($\\alpha$, rad), `translation` ($\\beta \\le 0$, m).
+    - `tip_force`, `tip_moment`: (3,) N and N m, world frame, on the innermost tube's tip.
+    - `gravity`: (3,) m/s^2, world frame; needs `densities`, (n,) kg/m^3.
+    - `tol`: rtol = atol of the integration.
+    - `guess`: a previous result of this function (warm start), or an (n + 2,) array of the
+      unknowns: the base twist rates $\\zeta$ (1/m) then the bending base moment
+      $(R(0)^T m(0))_{xy}$ (N m). Default: the unloaded, torsionally rigid robot.
+    - `at`: arc lengths in $[0, \\ell_1]$ at which to return the backbone.
+
+    **Returns:** a dict with `tip_position` (3,), `tip_rotation` (3, 3), `base_torque` (n,),
+    `base_twist` ($\\psi(0)$, n), `base_moment` ($m(0)$, world frame, 3), `energy` (J),
+    `success`, `residual` (max, 1/m) and, with `at`, `backbone` (len(at), 3).
+    """
+    model = LoadedModel(robot, translation, tip_force, tip_moment, gravity, densities)
+    n = model.n
+    alpha = np.asarray(rotation, float)
+    iR, im = slice(2 * n + 3, 2 * n + 12), slice(2 * n + 12, 2 * n + 15)
+
+    def initial_state(x):
+        zeta = x[:n]
+        psi0 = model.psi0(alpha, zeta)
+        R0 = _rz(psi0[0])
+        # The axial base moment is not an unknown: it is the sum of the tubes' torsion.
+        m0 = R0 @ np.array([x[n], x[n + 1], np.sum(model.GJ * zeta)])
+        return np.concatenate([psi0, model.GJ * zeta, np.zeros(3), R0.ravel(), m0, [0.0]])
+
+    def residual_of(end):
+        R, m = end[iR].reshape(3, 3), end[im]
+        mt = end[n : 2 * n].copy()
+        body = R.T @ (m - model.M)
+        mt[0] -= R[:, 2] @ model.M  # the innermost tube carries the axial tip moment
+        return np.concatenate([body[:2] / model.EI_scale, mt / model.GJ])
+
+    def residual(x):
+        x = np.concatenate([x[:n], x[n:] * model.EI_scale])
+        end = _integrate(model, initial_state(x), model.loaded_rhs, tol)
+        return residual_of(end)
+
+    if guess is None:
+        rigid = lambda s, y, *sec: model.loaded_rhs(s, y, *sec, guess=True)
+        psi0 = model.psi0(alpha, np.zeros(n))
+        y0 = np.concatenate([psi0, np.zeros(n + 3), _rz(psi0[0]).ravel(), np.zeros(4)])
+        end = _integrate(model, y0, rigid, tol)
+        # Integrated from m(0) = 0, m(l_1) = -int p' x n; so m(0) = M + int p' x n.
+        base = _rz(psi0[0]).T @ (model.M - end[im])
+        zeta = -end[n : 2 * n] / model.GJ
+        zeta[0] += base[2] / model.GJ[0]
+        x0 = np.concatenate([zeta, base[:2]])
+    elif isinstance(guess, dict):
+        psi0 = np.asarray(guess["base_twist"], float)
+        base = _rz(psi0[0]).T @ np.asarray(guess["base_moment"], float)
+        x0 = np.concatenate([np.asarray(guess["base_torque"], float) / model.GJ, base[:2]])
+    else:
+        x0 = np.asarray(guess, float)
+    x0 = np.concatenate([x0[:n], x0[n:] / model.EI_scale])
+
+    root = scipy.optimize.root(residual, x0, method="hybr", tol=1e-12)
+    x = np.concatenate([root.x[:n], root.x[n:] * model.EI_scale])
+    y0 = initial_state(x)
+    at_sorted = None if at is None else np.sort(np.asarray(at, float))
+    if at_sorted is not None and (at_sorted[0] < 0 or at_sorted[-1] > model.end):
+        raise ValueError(f"`at` must lie in [0, {model.end}] (the innermost tube's tip)")
+    end, samples = _integrate_sampled(model, y0, model.loaded_rhs, tol, at_sorted)
+    error = np.max(np.abs(residual_of(end)))
+    R = end[iR].reshape(3, 3)
+    # e3 . R^T m = sum_i m_i holds along the solution (a check of the integration).
+    drift = abs(R[:, 2] @ end[im] - end[n : 2 * n].sum()) / model.EI_scale
+    zeta = x[:n]
+    out = dict(
+        tip_position=end[2 * n : 2 * n + 3],
+        tip_rotation=R,
+        base_torque=model.GJ * zeta,
+        base_twist=y0[:n],
+        base_moment=y0[im],
+        energy=end[-1] + 0.5 * np.sum(model.GJ * zeta**2 * -model.beta),
+        success=bool(root.success) and error < 1e-6 and drift < 1e-6,
+        residual=error,
+    )
+    if at is not None:
+        order = np.argsort(np.asarray(at, float), kind="stable")
+        backbone = np.empty((order.size, 3))
+        backbone[order] = samples[:, 2 * n : 2 * n + 3]
+        out["backbone"] = backbone
+    return out
+
+
+def backbone_loaded(robot, rotation, translation, at, **loads):
+    """Backbone positions p(s) (len(at), 3) of the loaded equilibrium (`shooting_loaded`)."""
+    return shooting_loaded(robot, rotation, translation, at=at, **loads)["backbone"]
