@@ -316,6 +316,7 @@ def shooting_loaded(
     tol=1e-10,
     guess=None,
     at=None,
+    load_steps=1,
 ):
     """The loaded equilibrium by solve_ivp (DOP853, section by section) + root (hybr).
 
@@ -329,11 +330,21 @@ def shooting_loaded(
       unknowns: the base twist rates $\\zeta$ (1/m) then the bending base moment
       $(R(0)^T m(0))_{xy}$ (N m). Default: the unloaded, torsionally rigid robot.
     - `at`: arc lengths in $[0, \\ell_1]$ at which to return the backbone.
+    - `load_steps`: solve at loads scaled by $k/K$, $k = 1..K$, each warm-starting the next:
+      a large load can otherwise take Newton from the first-order guess to another branch.
 
     **Returns:** a dict with `tip_position` (3,), `tip_rotation` (3, 3), `base_torque` (n,),
     `base_twist` ($\\psi(0)$, n), `base_moment` ($m(0)$, world frame, 3), `energy` (J),
     `success`, `residual` (max, 1/m) and, with `at`, `backbone` (len(at), 3).
     """
+    if load_steps > 1:
+        scale = lambda v, k: None if v is None else np.asarray(v, float) * k / load_steps
+        for k in range(1, load_steps):
+            loads = [scale(v, k) for v in (tip_force, tip_moment, gravity)]
+            step = dict(tip_force=loads[0], tip_moment=loads[1], gravity=loads[2])
+            guess = shooting_loaded(
+                robot, rotation, translation, **step, densities=densities, tol=tol, guess=guess
+            )
     model = LoadedModel(robot, translation, tip_force, tip_moment, gravity, densities)
     n = model.n
     alpha = np.asarray(rotation, float)
@@ -410,3 +421,43 @@ def shooting_loaded(
 def backbone_loaded(robot, rotation, translation, at, **loads):
     """Backbone positions p(s) (len(at), 3) of the loaded equilibrium (`shooting_loaded`)."""
     return shooting_loaded(robot, rotation, translation, at=at, **loads)["backbone"]
+
+
+def planar_elastica_cantilever(EI, L, F_perp, F_axial=0.0):
+    """Tip displacement (dx, dz) of a straight clamped cantilever under a dead tip force.
+
+    The rod is clamped at the origin along +z and the force is (F_perp, F_axial) in the
+    (x, z) plane (F_axial > 0 pulls). With $\\theta$ the tangent's angle from z towards x,
+    moment balance about y is the large-deflection elastica
+
+    $$EI\\,\\theta'' = -(F_\\perp\\cos\\theta - F_{ax}\\sin\\theta),\\qquad \\theta(0) = 0,\\quad
+    \\theta'(L) = 0,$$
+
+    and $(x, z)' = (\\sin\\theta, \\cos\\theta)$. Solved with `scipy.integrate.solve_bvp` in
+    $t = s/L$, continued from the unloaded rod in load steps (each step's solution is the
+    next one's guess, which keeps collocation on the branch that grows from zero load).
+    Returns $(x(L), z(L) - L)$, m.
+    """
+    a, b = F_perp * L**2 / EI, F_axial * L**2 / EI  # dimensionless loads
+
+    def bc(ya, yb):
+        return np.array([ya[0], yb[1], ya[2], ya[3]])
+
+    t = np.linspace(0.0, 1.0, 41)
+    y = np.zeros((4, t.size))
+    y[3] = t
+    steps = int(np.ceil(max(abs(a), abs(b)) / 0.5)) + 1
+    for lam in np.linspace(0.0, 1.0, steps + 1)[1:]:
+
+        def rhs(t, y, lam=lam):
+            theta, k = y[0], y[1]
+            return np.stack(
+                [k, -lam * (a * np.cos(theta) - b * np.sin(theta)), np.sin(theta), np.cos(theta)]
+            )
+
+        out = scipy.integrate.solve_bvp(rhs, bc, t, y, tol=1e-10, max_nodes=100000)
+        if not out.success:
+            raise RuntimeError(f"the elastica did not converge: {out.message}")
+        t, y = out.x, out.y
+    tip = out.sol(1.0)
+    return np.array([L * tip[2], L * (tip[3] - 1.0)])
