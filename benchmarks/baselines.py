@@ -407,7 +407,9 @@ def shooting_loaded(
         base_twist=y0[:n],
         base_moment=y0[im],
         energy=end[-1] + 0.5 * np.sum(model.GJ * zeta**2 * -model.beta),
-        success=bool(root.success) and error < 1e-6 and drift < 1e-6,
+        # Judged by the residual, not root's flag: hybr says "not making good progress" when
+        # the first-order guess is already a root to round-off (a small weight, say).
+        success=bool(error < 1e-8 and drift < 1e-8),
         residual=error,
     )
     if at is not None:
