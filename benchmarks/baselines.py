@@ -1,8 +1,8 @@
 r"""What a Python user would write instead: the same equations in NumPy/SciPy.
 
-Both baselines solve the model of `cannula_jax/_vector_field.py` written from the README,
-independently of the package's code: for each tube the twist $\psi_i$ and the torsional
-moment $m_i$,
+The two unloaded baselines solve the model of `cannula_jax/_vector_field.py` written from the
+README, independently of the package's code: for each tube the twist $\psi_i$ and the
+torsional moment $m_i$,
 
 $$\psi_i' = \tau_i + m_i/(G_iJ_i),\qquad m_i' = -E_iI_i\kappa_i\,u_{iy},\qquad
 \begin{bmatrix}u_{ix}\\u_{iy}\end{bmatrix} = R_z(-\psi_i)\,
@@ -17,6 +17,36 @@ sums over the tubes present at $s$, with $\psi_i(0) = \alpha_i - \beta_i\zeta_i 
   first-order guess.
 - `collocation`: `scipy.integrate.solve_bvp` on $(\psi, m, p, R)$ over $[0, \ell]$; a tube
   that has ended is frozen there, so its free-end condition can be imposed at $\ell$.
+
+**Loads** (Rucker, Jones & Webster, IEEE T-RO 2010), written from the physics, again
+independently of the package: a world-frame tip force $F$ and moment $M$ on the innermost
+tube's tip $\ell_1$ and each tube's weight $q_i = \rho_i A_i g$, $A_i = \tfrac\pi4(OD_i^2 -
+ID_i^2)$, where it lies at $s \ge 0$. The internal force is a dead load in closed form and the
+total internal moment $m$ (world frame) follows from the balance of the distal part:
+
+$$n(s) = F + \sum_i q_i\,(\ell_i - s)_+,\qquad m' = -p' \times n,\qquad m(\ell_1) = M.$$
+
+Tube $i$'s frame is $R\,R_z(\theta_i)$, $\theta_i = \psi_i - \psi_1$, so $u_{i,xy} =
+R_z(\theta_i)^T u_{1,xy}$, and the bending moments of the tubes present add up to $m$:
+
+$$u_{1,xy} = \frac{(R^Tm)_{xy} + \sum_i E_iI_i\kappa_i(\cos\theta_i, \sin\theta_i)}{\sum_i
+E_iI_i},\qquad m_i' = -E_iI_i\kappa_i\,u_{iy},\qquad \psi_i' = \tau_i + m_i/(G_iJ_i),$$
+
+(no friction: contact between the tubes carries no axial moment), $R' = R\hat u_1$ with $u_1 =
+(u_{1x}, u_{1y}, \psi_1')$, $p' = Re_3$. Along any solution $e_3 \cdot R^Tm = \sum_i m_i$
+(the axial balance), which `shooting_loaded` checks. At $s = 0$: $p = 0$, $R = R_z(\psi_1(0))$,
+$\psi_i(0)$ and $m_i(0) = G_iJ_i\zeta_i$ as above, $R(0)^Tm(0) = (b_x, b_y, \sum_i m_i(0))$.
+
+- `shooting_loaded`: the state $(\psi, m_i, p, R, m)$ plus the energy $\int \sum_i
+  \tfrac12 E_iI_i|u_{i,xy} - (\kappa_i, 0)|^2 + \tfrac12 m_i^2/G_iJ_i$ (plus the
+  transmissions $\tfrac12 G_iJ_i\zeta_i^2(-\beta_i)$), by solve_ivp (DOP853) section by
+  section; `root` (hybr) finds the $n + 2$ unknowns $(\zeta, b_x, b_y)$ from the $n + 2$ tip
+  conditions $(R^T(m - M))_{xy} = 0$ at $\ell_1$, $m_1(\ell_1) = e_3 \cdot R^TM$, $m_i(\ell_i)
+  = 0$ ($i \ge 2$), starting from the unloaded, torsionally rigid robot with the load moment
+  $m(0) = M + \int_0^{\ell_1} p' \times n$ accumulated along it. With zero load it is
+  `shooting` ($m \equiv 0$).
+- `planar_elastica_cantilever`: the planar large-deflection elastica of one straight
+  cantilever under a dead tip force, by solve_bvp: an independent check of the above.
 """
 
 import numpy as np

@@ -41,7 +41,11 @@ def test_loaded_reference_case(case):
     (ref,) = case["solutions"]
     grid = case.get("s_grid_m")
     out = baselines.shooting_loaded(
-        reference_robot(case), inputs["alpha_rad"], inputs["beta_m"], **loads(case), tol=1e-11,
+        reference_robot(case),
+        inputs["alpha_rad"],
+        inputs["beta_m"],
+        **loads(case),
+        tol=1e-11,
         at=grid,
     )
     assert out["success"]
@@ -93,7 +97,11 @@ def test_two_tube_cantilever_under_its_weight():
     od, id_ = (1.0e-3, 1.2e-3), (0.8e-3, 1.1e-3)
     robot = cj.Robot([tube(od=o, id_=i, E=E, length=LENGTH) for o, i in zip(od, id_)])
     out = baselines.shooting_loaded(
-        robot, [0.0, 1.0], [-0.02, -0.02], gravity=[9.81, 0.0, 0.0], densities=[RHO, 8000.0],
+        robot,
+        [0.0, 1.0],
+        [-0.02, -0.02],
+        gravity=[9.81, 0.0, 0.0],
+        densities=[RHO, 8000.0],
         tol=1e-11,
     )
     q = 9.81 * sum(rho * np.pi / 4 * (o**2 - i**2) for rho, o, i in zip((RHO, 8000.0), od, id_))
@@ -180,8 +188,10 @@ def test_planar_elastica_small_force():
 @pytest.mark.parametrize("F", [1.0, 5.0, 20.0])
 def test_planar_elastica_is_the_elliptic_elastica(F):
     assert_close(
-        "tip", baselines.planar_elastica_cantilever(EI, LENGTH, F),
-        elliptic_elastica(EI, LENGTH, F), atol=1e-11,
+        "tip",
+        baselines.planar_elastica_cantilever(EI, LENGTH, F),
+        elliptic_elastica(EI, LENGTH, F),
+        atol=1e-11,
     )
 
 
@@ -196,3 +206,17 @@ def test_oblique_tip_force_is_the_planar_elastica(axial):
     dx, dz = baselines.planar_elastica_cantilever(EI, LENGTH, F, axial)
     assert out["success"]
     assert_close("tip_position", out["tip_position"], [dx, 0.0, LENGTH + dz], atol=1e-9)
+
+
+def test_backbone_and_warm_start():
+    robot, at = straight_robot(), [0.05, 0.0, 0.1, 0.02]
+    kwargs = dict(tip_force=[0.0, 3.0, 0.0], tip_moment=[0.0, 0.0, 1e-3], tol=1e-11)
+    out = baselines.shooting_loaded(robot, [0.5], [0.0], at=at, **kwargs)
+    backbone = baselines.backbone_loaded(robot, [0.5], [0.0], at, guess=out, **kwargs)
+    # in the order asked; the ends are the base and the tip
+    assert_close("base", backbone[1], np.zeros(3), atol=0)
+    assert_close("tip", backbone[2], out["tip_position"], atol=1e-13)
+    assert_close("backbone", backbone, out["backbone"], atol=1e-12)
+    assert backbone[3, 1] < backbone[0, 1] < backbone[2, 1]
+    with pytest.raises(ValueError, match="must lie in"):
+        baselines.shooting_loaded(robot, [0.5], [0.0], at=[0.2], **kwargs)
