@@ -379,6 +379,9 @@ def shooting_loaded(
     n = model.n
     alpha = np.asarray(rotation, float)
     iR, im = slice(2 * n + 3, 2 * n + 12), slice(2 * n + 12, 2 * n + 15)
+    at_sorted = None if at is None else np.sort(np.asarray(at, float))
+    if at_sorted is not None and (at_sorted[0] < 0 or at_sorted[-1] > model.end):
+        raise ValueError(f"`at` must lie in [0, {model.end}] (the innermost tube's tip)")
 
     def initial_state(x):
         zeta = x[:n]
@@ -421,9 +424,6 @@ def shooting_loaded(
     root = scipy.optimize.root(residual, x0, method="hybr", tol=1e-12)
     x = np.concatenate([root.x[:n], root.x[n:] * model.EI_scale])
     y0 = initial_state(x)
-    at_sorted = None if at is None else np.sort(np.asarray(at, float))
-    if at_sorted is not None and (at_sorted[0] < 0 or at_sorted[-1] > model.end):
-        raise ValueError(f"`at` must lie in [0, {model.end}] (the innermost tube's tip)")
     end, samples = _integrate_sampled(model, y0, model.loaded_rhs, tol, at_sorted)
     error = np.max(np.abs(residual_of(end)))
     R = end[iR].reshape(3, 3)
