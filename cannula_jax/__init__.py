@@ -9,8 +9,10 @@ translations. Units are SI; tubes are listed innermost first.
 from . import examples as examples
 from ._batched import BatchSolution as BatchSolution, solve_batch as solve_batch
 from ._equilibria import (
+    Equilibria as Equilibria,
     SnapCheck as SnapCheck,
     equilibria as equilibria,
+    equilibria_batch as equilibria_batch,
     snap_free as snap_free,
 )
 from ._ik import (
@@ -23,7 +25,7 @@ from ._integrator import (
     Adaptive as Adaptive,
     FixedSteps as FixedSteps,
 )
-from ._jacobian import tip_jacobian as tip_jacobian
+from ._jacobian import compliance as compliance, tip_jacobian as tip_jacobian
 from ._plot import (
     plot_backbone as plot_backbone,
     plot_sweep as plot_sweep,

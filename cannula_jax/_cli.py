@@ -225,7 +225,8 @@ def _integrator(robot, steps: int):
     """
     from ._integrator import FixedSteps
 
-    return FixedSteps(steps=max(FixedSteps().for_robot(robot).steps, steps))
+    rule = FixedSteps()
+    return FixedSteps(steps=max(rule.points_per_section * int(rule.substeps(robot)), steps))
 
 
 def _save_solution_picture(solution, names, title, path) -> None:

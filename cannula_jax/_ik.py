@@ -48,10 +48,11 @@ import jax.numpy as jnp
 from ._custom_types import Array, ArrayLike, BoolScalar, Float, IntScalar, Scalar
 from ._integrator import AbstractIntegrator, FixedSteps
 from ._jacobian import jacobian_and_solution
+from ._loads import make_loads
 from ._robot import Robot
 from ._sampling import ActuationLimits, actuation_limits, sample_actuations
 from ._solution import Solution
-from ._solve import solve
+from ._solve import _solve, default_tolerance
 
 
 class IK_RESULTS(eqx.Enumeration):  # noqa: N801  (named like optimistix's RESULTS)
@@ -198,6 +199,7 @@ def _inverse_kinematics(
     rotation_limited: bool,
     options: dict,
     settings: dict,
+    loads,
 ) -> IKResult:
     n = robot.num_tubes
     m = 2 * n
@@ -289,7 +291,7 @@ def _inverse_kinematics(
         step = jnp.linalg.solve(A + c.damping * jnp.diag(diag), g)
         q_trial = jnp.where(first, c.q, project(c.q + jnp.where(first, 0.0, step)))
         J_trial, sol_trial = jacobian_and_solution(
-            robot, q_trial[:n], q_trial[n:], c.solution.base_twist_rate, options
+            robot, q_trial[:n], q_trial[n:], c.solution, options, loads
         )
         J_trial = J_trial[:rows] * scale[:, None]
         cost_trial = cost_of(sol_trial)
@@ -361,8 +363,11 @@ def _inverse_kinematics(
 
 
 @eqx.filter_jit
-def _seed_table(robot, rotation, translation, options):
-    sols = jax.vmap(lambda a, b: solve(robot, a, b, throw=False, **options))(rotation, translation)
+def _seed_table(robot, rotation, translation, options, loads):
+    def one(a, b):
+        return _solve(robot, a, b, loads, None, *options)
+
+    sols = jax.vmap(one)(rotation, translation)
     return jnp.concatenate([rotation, translation], axis=-1), sols
 
 
@@ -385,6 +390,9 @@ def inverse_kinematics(
     seed: int = 0,
     integrator: AbstractIntegrator = FixedSteps(),
     max_steps: int = 40,
+    tip_force: ArrayLike | None = None,
+    tip_moment: ArrayLike | None = None,
+    gravity: ArrayLike | None = None,
 ) -> IKResult:
     r"""The actuation that brings the tip to `target_position` (and `target_orientation`).
 
@@ -412,6 +420,8 @@ def inverse_kinematics(
     - `restarts`: how many further seeds (next nearest first) to try when an attempt
       stalls or uses up its share, `max_iterations // (restarts + 1)`, of the iterations.
     - `integrator`, `max_steps`: passed to [`solve`][].
+    - `tip_force`, `tip_moment`, `gravity`: world-frame loads held during the motion, as
+      in [`solve`][] (IK under a known load: e.g. a tool's weight).
 
     **Returns:** an [`IKResult`][]. An unreachable target is not an error: it ends with
     `status == IK_RESULTS.unreachable` and the closest point found.
@@ -465,12 +475,13 @@ def inverse_kinematics(
                     "inverse_kinematics: `initial_actuation` must be (rotation, translation) "
                     f"or a ({2 * n},) array; got shape {q0.shape}."
                 )
-    if isinstance(integrator, FixedSteps):
-        integrator = integrator.for_robot(robot)
     # Each iteration continues from the previous equilibrium ("nearest" branch); the
     # stability check on acceptance keeps the iteration on stable branches.
     step_options = dict(integrator=integrator, max_steps=int(max_steps), branch="nearest")
     dtype = jnp.result_type(float)
+    loads = make_loads("inverse_kinematics", robot, tip_force, tip_moment, gravity, dtype)
+    tol = default_tolerance(dtype)
+    seed_options = (integrator, tol, tol, int(max_steps), "nearest")
     if q0 is None:
         seed_rotation, seed_translation = sample_actuations(
             robot,
@@ -486,7 +497,7 @@ def inverse_kinematics(
     # The seeds are solved without the target, so under vmap over targets once per batch.
     # Newton from the rigid guess only (no branch search: unstable seeds are skipped
     # anyway, and the table has plenty).
-    seeds = _seed_table(robot, seed_rotation, seed_translation, step_options)
+    seeds = _seed_table(robot, seed_rotation, seed_translation, seed_options, loads)
     settings = dict(
         damping=float(damping),
         max_iterations=int(max_iterations),
@@ -506,4 +517,5 @@ def inverse_kinematics(
         rotation_limits is not None,
         step_options,
         settings,
+        loads,
     )

@@ -1,16 +1,22 @@
 r"""Integration of the equilibrium ODE section by section.
 
-Each section $[a, b]$ of the backbone (see [`cannula_jax.Robot`][] and `Sections`) is
-mapped to $t \in [0, 1]$, $s = a + t(b - a)$, so that $dy/dt = (b - a) f(s, y)$. The cut
-points thus enter the solution smoothly, and zero-length sections cost nothing in
-accuracy. Two integrators are offered:
+Each section $[a, b]$ of the backbone (see `_robot.sections`) is mapped to $t \in [0, 1]$,
+$s = a + t(b - a)$, so that $dy/dt = (b - a) f(s, y)$. The cut points thus enter the
+solution smoothly, and zero-length sections cost nothing in accuracy. Two integrators:
 
-- [`FixedSteps`][]: the Butcher tableau of any explicit diffrax Runge--Kutta solver,
-  stepped a fixed number of times per section inside `lax.scan`. No step-size control,
-  so the cost is known in advance, every configuration of a `vmap` batch does the same
-  work, and both forward- and reverse-mode autodiff go through. This is the default.
-- [`Adaptive`][]: `diffrax.diffeqsolve` with a PID step-size controller on every
-  section; used as the tight reference in the tests and the accuracy benchmarks.
+- [`FixedSteps`][]: the Butcher tableau of any explicit diffrax Runge--Kutta solver, a
+  fixed number of steps per section. No step-size control, so every configuration of a
+  batch does the same work, and both forward- and reverse-mode autodiff go through. This
+  is the default.
+- [`Adaptive`][]: `diffrax.diffeqsolve` with a PID step-size controller on every section;
+  the tight reference of the tests and the accuracy benchmarks.
+
+**One discretisation.** The default step count is a rule evaluated on the robot's numbers,
+traced or not (inside `jit`/`grad` over the robot it gives exactly what it gives outside),
+so a fit and the forward runs of its result are the same discrete problem: each section
+has `points` saved points (6) and `substeps` steps between consecutive ones, with
+`points * substeps` $\ge \max(6, \lceil 2.5\,\Theta\rceil)$ and $\Theta$ the largest total
+precurvature angle $\int|\kappa_i|\,d\sigma$ of any tube.
 """
 
 import abc
@@ -25,15 +31,26 @@ import numpy as np
 
 from ._custom_types import PyTree
 
+#: Saved points per section of the default rule, and its largest step count per section.
+_POINTS = 6
+_MAX_STEPS = 66
+
 
 class AbstractIntegrator(eqx.Module):
     """How the ODE is integrated across one section."""
 
     @abc.abstractmethod
     def integrate_section(
-        self, field: Callable, y0: PyTree, args: PyTree, lower, upper, save: bool
+        self,
+        field: Callable,
+        y0: PyTree,
+        lower,
+        upper,
+        save: bool,
+        substeps,
+        differentiable: bool,
     ) -> tuple[PyTree, PyTree | None]:
-        """Integrate `field` from `s = lower` to `upper`.
+        """Integrate `field(s, y)` from `s = lower` to `upper`.
 
         Returns the state at `upper` and, if `save`, the states at `points_per_section`
         equally spaced arc lengths after `lower` (the last one being `upper`).
@@ -44,12 +61,17 @@ class AbstractIntegrator(eqx.Module):
     def points_per_section(self) -> int:
         """How many saved points each section contributes to a solution."""
 
+    def substeps(self, robot):
+        """Steps between consecutive saved points (1 unless the integrator says more)."""
+        del robot
+        return 1
+
 
 def _scaled(field, lower, upper):
     length = upper - lower
 
-    def scaled(t, y, args):
-        dy = field(lower + t * length, y, args)
+    def scaled(t, y):
+        dy = field(lower + t * length, y)
         return jtu.tree_map(lambda v: length * v, dy)
 
     return scaled
@@ -68,6 +90,24 @@ def _axpy(y, h, ks, coefficients):
     return jtu.tree_map(combine, y, *[k for _, k in terms])
 
 
+def total_bending_angle(robot):
+    r"""$\Theta = \max_i \int_0^{L_i} |\kappa_i(\sigma)|\,d\sigma$, rad (traced or not)."""
+    angles = []
+    for tube in robot.tubes:
+        prec = tube.precurvature
+        if prec.is_piecewise_constant:
+            if prec.starts.shape[0] == 0:
+                angles.append(jnp.zeros_like(tube.length))
+                continue
+            ends = jnp.concatenate([prec.starts[1:], tube.length[None]])
+            angles.append(jnp.sum(jnp.abs(prec.curvatures) * jnp.clip(ends - prec.starts, 0.0)))
+        else:
+            sigma = jnp.linspace(0.0, 1.0, 65) * tube.length
+            kappa = jnp.abs(jax.vmap(lambda x: prec(x)[0])(sigma))
+            angles.append(jnp.trapezoid(kappa, sigma))
+    return jnp.max(jnp.stack(angles))
+
+
 class FixedSteps(AbstractIntegrator):
     r"""A fixed number of explicit Runge--Kutta steps on every section.
 
@@ -75,11 +115,13 @@ class FixedSteps(AbstractIntegrator):
 
     - `solver`: any explicit diffrax Runge--Kutta solver (`diffrax.AbstractERK`); only its
       Butcher tableau is used. Default `diffrax.Tsit5()` (order 5).
-    - `steps`: steps per section (static), or `None` (default) to choose from the robot
-      when it is solved: $\max(6, \lceil 2.5\,\Theta \rceil)$ with $\Theta$ the largest
-      total precurvature angle $\int|\kappa_i|\,d\sigma$ of any tube (12 when the robot is
-      traced, e.g. under `vmap` over robots). This keeps the tip within 1 micrometre of the
-      tight reference on 100--250 mm robots (see the README).
+    - `steps`: steps per section (static), or `None` (default) for the rule: 6 saved points
+      per section with $m = \lceil \max(6, \lceil 2.5\,\Theta\rceil) / 6\rceil$ steps
+      between consecutive ones ($6m \le 66$ steps per section), $\Theta$ the largest total
+      precurvature angle of any tube. The rule is evaluated on the robot's numbers whether
+      they are concrete or traced, so `jit`/`grad`/`vmap` over robots see the same
+      discretisation as a plain call. It keeps the tip within 1 micrometre of the tight
+      reference on 100--250 mm robots (see the README).
     """
 
     solver: diffrax.AbstractERK = diffrax.Tsit5()
@@ -96,17 +138,19 @@ class FixedSteps(AbstractIntegrator):
 
     @property
     def points_per_section(self) -> int:
-        if self.steps is None:
-            raise ValueError("FixedSteps(steps=None) must be resolved for a robot first.")
-        return self.steps
+        return _POINTS if self.steps is None else self.steps
 
-    def for_robot(self, robot) -> "FixedSteps":
-        """This integrator with `steps` chosen for `robot` if it was left as `None`."""
+    @property
+    def max_substeps(self) -> int:
+        return -(-_MAX_STEPS // _POINTS) if self.steps is None else 1
+
+    def substeps(self, robot):
         if self.steps is not None:
-            return self
-        return FixedSteps(solver=self.solver, steps=default_steps(robot))
+            return 1
+        steps = jnp.clip(jnp.ceil(2.5 * total_bending_angle(robot)), _POINTS, _MAX_STEPS)
+        return jnp.ceil(steps / _POINTS).astype(jnp.int32)
 
-    def integrate_section(self, field, y0, args, lower, upper, save):
+    def integrate_section(self, field, y0, lower, upper, save, substeps, differentiable):
         tableau = self.solver.tableau
         c = np.concatenate([[0.0], np.asarray(tableau.c)])
         b = np.asarray(tableau.b_sol)
@@ -117,19 +161,33 @@ class FixedSteps(AbstractIntegrator):
         while num_stages > 1 and b[num_stages - 1] == 0.0:
             num_stages -= 1
         f = _scaled(field, lower, upper)
-        h = 1.0 / self.steps
+        points = self.points_per_section
+        dtype = jnp.result_type(lower)
+        h = 1.0 / (points * jnp.asarray(substeps, dtype))
 
-        def step(y, k):
-            t = k * h
+        def step(t, y):
             ks = []
             for stage in range(num_stages):
                 y_stage = y if stage == 0 else _axpy(y, h, ks, a_lower[stage - 1])
-                ks.append(f(t + c[stage] * h, y_stage, args))
-            y_next = _axpy(y, h, ks, b[:num_stages])
-            return y_next, (y_next if save else None)
+                ks.append(f(t + c[stage] * h, y_stage))
+            return _axpy(y, h, ks, b[:num_stages])
 
-        dtype = jnp.result_type(lower)
-        return jax.lax.scan(step, y0, jnp.arange(self.steps, dtype=dtype))
+        def interval(y, j):
+            start = j * (h * substeps)
+            if isinstance(substeps, int) and substeps == 1:
+                y = step(start, y)
+            elif differentiable:
+                # Reverse-mode autodiff needs a loop of static length: skip the surplus.
+                def sub(y, k):
+                    y = jax.lax.cond(k < substeps, lambda y: step(start + k * h, y), lambda y: y, y)
+                    return y, None
+
+                y, _ = jax.lax.scan(sub, y, jnp.arange(self.max_substeps, dtype=dtype))
+            else:
+                y = jax.lax.fori_loop(0, substeps, lambda k, y: step(start + k * h, y), y)
+            return y, (y if save else None)
+
+        return jax.lax.scan(interval, y0, jnp.arange(points, dtype=dtype))
 
 
 class Adaptive(AbstractIntegrator):
@@ -159,7 +217,8 @@ class Adaptive(AbstractIntegrator):
     def points_per_section(self) -> int:
         return self.points
 
-    def integrate_section(self, field, y0, args, lower, upper, save):
+    def integrate_section(self, field, y0, lower, upper, save, substeps, differentiable):
+        del substeps, differentiable
         f = _scaled(field, lower, upper)
         dtype = jnp.result_type(lower)
         saveat = diffrax.SaveAt(
@@ -167,48 +226,21 @@ class Adaptive(AbstractIntegrator):
             ts=jnp.linspace(0.0, 1.0, self.points + 1, dtype=dtype)[1:] if save else None,
         )
         solution = diffrax.diffeqsolve(
-            diffrax.ODETerm(f),
+            diffrax.ODETerm(lambda t, y, args: f(t, y)),
             self.solver,
             t0=jnp.zeros((), dtype),
             t1=jnp.ones((), dtype),
             dt0=jnp.asarray(0.05, dtype),
             y0=y0,
-            args=args,
             saveat=saveat,
             stepsize_controller=diffrax.PIDController(rtol=self.rtol, atol=self.atol),
             max_steps=self.max_steps,
             adjoint=self.adjoint,
             throw=False,
         )
-        if save:
-            ys = solution.ys
-            y1 = jtu.tree_map(lambda v: v[-1], ys)
-            return y1, ys
-        return jtu.tree_map(lambda v: v[-1], solution.ys), None
-
-
-def default_steps(robot) -> int:
-    """Steps per section for `robot`: 2.5 per radian of its most curved tube, at least 6."""
-    angles = []
-    for tube in robot.tubes:
-        prec = tube.precurvature
-        try:
-            length = float(tube.length)
-            if prec.is_piecewise_constant:
-                starts = np.asarray(prec.starts, dtype=float)
-                ends = np.append(starts[1:], length)
-                angles.append(float(np.sum(np.abs(np.asarray(prec.curvatures)) * (ends - starts))))
-            else:
-                sigma = np.linspace(0.0, length, 65)
-                kappa = np.abs(np.asarray(jax.vmap(lambda x: prec(x)[0])(jnp.asarray(sigma))))
-                angles.append(float(np.trapezoid(kappa, sigma)))
-        except (
-            TypeError,
-            jax.errors.ConcretizationTypeError,
-            jax.errors.TracerArrayConversionError,
-        ):
-            return 12
-    return int(min(64, max(6, np.ceil(2.5 * max(angles)))))
+        ys = solution.ys
+        y1 = jtu.tree_map(lambda v: v[-1], ys)
+        return y1, (ys if save else None)
 
 
 def integrate(
@@ -216,23 +248,43 @@ def integrate(
     field: Callable,
     y0: PyTree,
     sections: PyTree,
-    make_args: Callable,
-    save: bool,
-) -> tuple[PyTree, PyTree | None]:
-    """Integrate across all sections (stacked along their leading axis) with `lax.scan`.
+    *,
+    substeps=1,
+    save: bool = False,
+    observe: Callable | None = None,
+    acc0: PyTree = None,
+    active=None,
+    differentiable: bool = True,
+) -> tuple[PyTree, PyTree | None, PyTree]:
+    """Integrate `field(s, y, section)` across all sections (stacked along their leading
+    axis) with `lax.scan`.
 
-    Returns the final state and, if `save`, the saved states stacked as
-    `(sections * points_per_section, ...)`.
+    - `save`: also return the states at every saved point, stacked as
+      `(sections * points_per_section, ...)`.
+    - `observe(y, acc)`: folded over the state at every saved point (e.g. the smallest
+      focal determinant); returns the final `acc`.
+    - `active`: `(sections,)` booleans, not batched, saying which sections to integrate
+      (the batched engine passes whether any element of its chunk has the section at
+      non-zero length); default: every section of non-zero length.
+    - `differentiable`: whether reverse-mode autodiff must go through (inner loops of
+      static length); forward mode always does.
+
+    Returns `(y1, saved or None, acc)`.
     """
-
     points = integrator.points_per_section
     fractions = np.arange(1, points + 1) / points
+    need_points = save or observe is not None
 
-    def body(y, section):
-        args = make_args(section)
+    def body(carry, item):
+        y, acc = carry
+        section, on = item
+        f = lambda s, y: field(s, y, section)  # noqa: E731
 
         def run(y):
-            return integrator.integrate_section(field, y, args, section.lower, section.upper, save)
+            y1, ys = integrator.integrate_section(
+                f, y, section.lower, section.upper, need_points, substeps, differentiable
+            )
+            return y1, ys
 
         def skip(y):
             # A zero-length section (cut points that coincide, e.g. tubes ending together)
@@ -240,9 +292,9 @@ def integrate(
             # the derivative with respect to the section's length, f(y), which every
             # consistent Runge--Kutta scheme has at zero length.
             length = section.upper - section.lower
-            dy = field(section.lower, y, args)
+            dy = f(section.lower, y)
             y1 = jtu.tree_map(lambda v, d: v + length * d, y, dy)
-            if not save:
+            if not need_points:
                 return y1, None
             ys = jtu.tree_map(
                 lambda v, d: (
@@ -255,10 +307,17 @@ def integrate(
             )
             return y1, ys
 
-        # Outside vmap this is a real branch; under vmap it becomes a select (both run).
-        return jax.lax.cond(section.upper > section.lower, run, skip, y)
+        if on is None:
+            on = section.upper > section.lower
+        # Outside vmap (or with an unbatched `on`) this is a real branch; under vmap with a
+        # batched `on` it becomes a select (both run).
+        y1, ys = jax.lax.cond(on, run, skip, y)
+        if observe is not None:
+            for k in range(points):
+                acc = observe(jtu.tree_map(lambda v: v[k], ys), acc)
+        return (y1, acc), (ys if save else None)
 
-    y1, ys = jax.lax.scan(body, y0, sections)
+    (y1, acc), ys = jax.lax.scan(body, (y0, acc0), (sections, active))
     if save:
         ys = jtu.tree_map(lambda v: v.reshape((-1,) + v.shape[2:]), ys)
-    return y1, ys
+    return y1, ys, acc

@@ -1,26 +1,30 @@
-r"""The tip's pose Jacobian with respect to the actuation.
+r"""Derivatives of the tip pose: with respect to the actuation ([`tip_jacobian`][]) and to
+the tip wrench ([`compliance`][]).
 
-Write the actuation as $q = (\alpha_1, \dots, \alpha_n, \beta_1, \dots, \beta_n)$. The tip
-pose $(p, R)$ depends on $q$ directly (through the integration) and through the shooting
-root $\zeta(q)$, defined implicitly by $r(\zeta, q) = 0$ (the tube-end torsional moments,
-see `_shooting`). By the implicit function theorem
+The tip pose $(p, R)$ depends on some inputs $q$ directly (through the integration) and
+through the shooting root $x(q)$, defined implicitly by $c(x, q) = 0$ (the tip conditions of
+`_shooting`). By the implicit function theorem
 
-$$\frac{d\zeta}{dq} = -\Big(\frac{\partial r}{\partial \zeta}\Big)^{-1}
-\frac{\partial r}{\partial q},$$
+$$\frac{dx}{dq} = -\Big(\frac{\partial c}{\partial x}\Big)^{-1}\frac{\partial c}{\partial q},$$
 
 applied at the converged root of [`solve`][] (no Newton iterate is differentiated; this is
 what `optimistix.ImplicitAdjoint` does for `jax.jacfwd(solve)`, done here directly so that
 the solve's branch search and stability test carry no tangents). One integration of the
-backbone from $(q, \zeta)$, pushed forward in the $3n$ directions of $(q, \zeta)$, gives
-the partial derivatives of the tip pose and of $r$ together; the chain rule then gives
+backbone from $(q, x)$, pushed forward in the directions of $(q, x)$, gives the partial
+derivatives of the tip pose and of $c$ together; the chain rule then gives
 
-$$J = \begin{bmatrix} dp/dq \\ \big(\tfrac{dR}{dq_j} R^\top\big)^\vee \end{bmatrix}
-\in \mathbb{R}^{6 \times 2n},$$
+$$J = \begin{bmatrix} dp/dq \\ \big(\tfrac{dR}{dq_j} R^\top\big)^\vee \end{bmatrix},$$
 
-rows 0--2 the tip's linear velocity and rows 3--5 its angular velocity, both in world
-coordinates ($\dot R R^\top = \widehat{\omega}$); columns $0..n-1$ the rotations and $n..2n-1$
-the translations, innermost tube first. $\dot R R^\top$ is skew only up to rounding, so its
-antisymmetric part is read off.
+rows 0--2 the tip's linear and rows 3--5 its angular displacement per unit $q_j$, both in
+world coordinates ($\dot R R^\top = \widehat{\omega}$; its antisymmetric part is read off,
+$\dot R R^\top$ being skew only up to rounding).
+
+- **Actuation** $q = (\alpha_1..\alpha_n, \beta_1..\beta_n)$: the $6\times 2n$ tip Jacobian.
+- **Tip wrench** $q = (f, l)$, world frame: the $6\times6$ compliance
+  $C = \partial(p, \theta)/\partial(f, l)$ (m/N, m/(N m), rad/N, rad/(N m)), the matrix of
+  deflection-based force sensing and stiffness-aware control. Its force-force block is
+  symmetric (a dead tip force is conservative); the moment columns are those of a dead
+  moment, which has no potential, so the matrix as a whole need not be.
 """
 
 import equinox as eqx
@@ -29,48 +33,58 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._custom_types import Array, ArrayLike, Float
-from ._integrator import AbstractIntegrator, FixedSteps, integrate
+from ._integrator import AbstractIntegrator, FixedSteps
+from ._loads import Loads, make_loads
 from ._precurvature import _concrete
 from ._robot import Robot
-from ._shooting import base_twist, stacked_sections
+from ._shooting import conditions, shoot, stacked_sections
 from ._solution import RESULTS, ConvergenceError, Solution
-from ._solve import check_actuation, solve
-from ._vector_field import FullState, full_field, rotation_z
+from ._solve import check_actuation, check_guess, solve
+from ._vector_field import Field, rotation_z
 
 
 def _vee_of_skew_part(W: Float[Array, "3 3 k"]) -> Float[Array, "3 k"]:
     return 0.5 * jnp.stack([W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]])
 
 
-def _tip_pose_and_residual(robot, integrator, q, zeta):
-    """Tip position, rotation and the shooting residual (tube-end moments / GJ) for
-    actuation `q` and base twist rates `zeta`, from one integration of the backbone."""
-    n = robot.num_tubes
-    rotation, translation = q[:n], q[n:]
+def _tip_pose_and_conditions(robot, integrator, rotation, translation, loads, x):
+    """Tip position, rotation and the tip conditions for unknowns `x`, one integration."""
+    field = Field(robot, translation, loads)
     secs = stacked_sections(robot, translation)
-    psi0 = base_twist(robot, rotation, translation, zeta)
-    GJ = robot.torsional_stiffness
-    y0 = FullState(
-        twist=psi0,
-        cos=jnp.cos(psi0),
-        sin=jnp.sin(psi0),
-        torque=GJ * zeta,
-        position=jnp.zeros(3, q.dtype),
-        rotation=rotation_z(psi0[0]),
-        energy=jnp.zeros((), q.dtype),
-    )
-    y1, _ = integrate(
-        integrator, full_field, y0, secs, lambda sec: (robot, translation, sec), save=False
-    )
-    return y1.position, y1.rotation, y1.torque / GJ
+    substeps = jax.lax.stop_gradient(integrator.substeps(robot))
+    end, _, _, _ = shoot(field, rotation, x, secs, integrator, substeps, kinematics=True)
+    return end.position, end.frame @ rotation_z(end.twist[0]), conditions(field, end)
+
+
+def _implicit_pose_jacobian(robot, integrator, build, q, x, tip_rotation):
+    """$J = d(p, \\theta)/dq$ at the root `x`, where `build(q)` gives `(rotation,
+    translation, loads)`."""
+    m = q.shape[0]
+    z = jnp.concatenate([q, x])
+    dp, dR, dc = jax.jacfwd(
+        lambda z: _tip_pose_and_conditions(robot, integrator, *build(z[:m]), z[m:])
+    )(z)
+    dx = -jnp.linalg.solve(dc[:, m:], dc[:, :m])
+    dp = dp[:, :m] + dp[:, m:] @ dx
+    dR = dR[..., :m] + dR[..., m:] @ dx
+    omega = _vee_of_skew_part(jnp.einsum("ijk,lj->ilk", dR, tip_rotation))
+    return jnp.concatenate([dp, omega], axis=0)
+
+
+def _unknowns(sol: Solution, robot, loaded):
+    zeta = sol.base_twist_rate
+    if not loaded:
+        return zeta
+    scale = sum(t.bending_stiffness for t in robot.tubes)
+    return jnp.concatenate([zeta, sol.base_moment[:2] / scale])
 
 
 @eqx.filter_jit
 def jacobian_and_solution(
-    robot, rotation, translation, guess, options: dict
+    robot, rotation, translation, guess, options: dict, loads: Loads | None = None
 ) -> tuple[Float[Array, "6 actuations"], Solution]:
-    """The pose Jacobian and the solution at one actuation; `options` go to `solve`
-    (with the integrator already resolved for the robot, outside any trace).
+    """The pose Jacobian with respect to the actuation and the solution at one actuation;
+    `options` go to `solve`.
 
     The solve itself is not differentiated (that would also push tangents through its
     branch search and stability test); the implicit function theorem is applied to the
@@ -79,24 +93,51 @@ def jacobian_and_solution(
     dtype = jnp.result_type(float)
     rotation = jnp.asarray(rotation, dtype)
     translation = jnp.asarray(translation, dtype)
-    sol = solve(robot, rotation, translation, initial_guess=guess, throw=False, **options)
+    sol = _solve_with(robot, rotation, translation, loads, guess, options)
     integrator = options["integrator"]
+    n = robot.num_tubes
     # No stop_gradient: differentiating J itself (with respect to the design or the
-    # actuation) stays exact, since zeta carries the solve's implicit derivatives.
+    # actuation) stays exact, since x carries the solve's implicit derivatives.
+    x = jnp.where(sol.converged, _unknowns(sol, robot, loads is not None), 0.0)
     q = jnp.concatenate([rotation, translation])
-    zeta = jnp.where(sol.converged, sol.base_twist_rate, 0.0)
-    # One forward-mode pass in the 3n directions of (q, zeta) gives the partial
-    # derivatives of the tip pose and of the residual; then d zeta/dq = -r_zeta^{-1} r_q
-    # at the root, and the chain rule.
-    m = q.shape[0]
-    x = jnp.concatenate([q, zeta])
-    dp, dR, dr = jax.jacfwd(lambda x: _tip_pose_and_residual(robot, integrator, x[:m], x[m:]))(x)
-    dzeta = -jnp.linalg.solve(dr[:, m:], dr[:, :m])
-    dp = dp[:, :m] + dp[:, m:] @ dzeta
-    dR = dR[..., :m] + dR[..., m:] @ dzeta
-    omega = _vee_of_skew_part(jnp.einsum("ijk,lj->ilk", dR, sol.tip_rotation))
-    J = jnp.concatenate([dp, omega], axis=0)
+    J = _implicit_pose_jacobian(
+        robot, integrator, lambda q: (q[:n], q[n:], loads), q, x, sol.tip_rotation
+    )
     return jnp.where(sol.converged, J, jnp.nan), sol
+
+
+def _solve_with(robot, rotation, translation, loads, guess, options):
+    kwargs = {}
+    if loads is not None:
+        kwargs = dict(tip_force=loads.tip_force, tip_moment=loads.tip_moment, gravity=loads.gravity)
+        # `solve` re-checks the densities; zero gravity on tubes without density is fine.
+        if any(t.density is None for t in robot.tubes):
+            kwargs.pop("gravity")
+    return solve(
+        robot, rotation, translation, initial_guess=guess, throw=False, **kwargs, **options
+    )
+
+
+def _resolve(caller, robot, rotation, translation, initial_guess, tip_force, tip_moment, gravity):
+    if translation is None and isinstance(robot, Robot):
+        translation = jnp.zeros((robot.num_tubes,))
+    check_actuation(caller, robot, rotation, translation)
+    dtype = jnp.result_type(float)
+    loads = make_loads(caller, robot, tip_force, tip_moment, gravity, dtype)
+    check_guess(caller, robot, initial_guess, loads is not None)
+    return translation, loads
+
+
+def _raise_unless_converged(caller, out, solution):
+    ok = _concrete(solution.converged)
+    if ok is None:
+        return solution.result.error_if(out, ~solution.converged)
+    if not np.all(ok):
+        raise ConvergenceError(
+            f"{caller}: no equilibrium found: {RESULTS[solution.result]} Try another "
+            "`initial_guess` or a larger `max_steps`, or throw=False to get NaN instead."
+        )
+    return out
 
 
 def tip_jacobian(
@@ -104,6 +145,9 @@ def tip_jacobian(
     rotation: ArrayLike,
     translation: ArrayLike | None = None,
     *,
+    tip_force: ArrayLike | None = None,
+    tip_moment: ArrayLike | None = None,
+    gravity: ArrayLike | None = None,
     initial_guess: Solution | ArrayLike | None = None,
     integrator: AbstractIntegrator = FixedSteps(),
     rtol: float | None = None,
@@ -120,9 +164,9 @@ def tip_jacobian(
     velocity $\omega_j = (dR/dq_j\,R^\top)^\vee$, both in world coordinates; columns
     $0..n-1$ the base rotations $\alpha_i$, $n..2n-1$ the translations $\beta_i$, innermost
     tube first. Computed by implicit differentiation through the Newton root (not finite
-    differences), in forward mode ($2n$ tangents).
+    differences), in forward mode.
 
-    **Arguments:** as for [`solve`][], plus
+    **Arguments:** as for [`solve`][] (loads included), plus
 
     - `return_solution`: also return the [`Solution`][] at this actuation (computed in the
       same pass, at no extra cost).
@@ -134,38 +178,82 @@ def tip_jacobian(
 
     Works under `jax.jit` and `jax.vmap` (over actuations or robots of one structure).
     """
-    if translation is None and isinstance(robot, Robot):
-        translation = jnp.zeros((robot.num_tubes,))
-    _validate(robot, rotation, translation, initial_guess)
-    if isinstance(initial_guess, Solution):
-        initial_guess = initial_guess.base_twist_rate
-    if isinstance(integrator, FixedSteps):
-        # Resolve the step count here: inside the compiled function the robot is traced.
-        integrator = integrator.for_robot(robot)
+    translation, loads = _resolve(
+        "tip_jacobian", robot, rotation, translation, initial_guess, tip_force, tip_moment, gravity
+    )
     options = dict(
         integrator=integrator, rtol=rtol, atol=atol, max_steps=int(max_steps), **solve_options
     )
-    J, solution = jacobian_and_solution(robot, rotation, translation, initial_guess, options)
+    J, solution = jacobian_and_solution(robot, rotation, translation, initial_guess, options, loads)
     if throw:
-        ok = _concrete(solution.converged)
-        if ok is None:
-            J, solution = solution.result.error_if((J, solution), ~solution.converged)
-        elif not np.all(ok):
-            raise ConvergenceError(
-                f"tip_jacobian: no equilibrium found: {RESULTS[solution.result]} Try another "
-                "`initial_guess` or a larger `max_steps`, or throw=False to get NaN instead."
-            )
+        J, solution = _raise_unless_converged("tip_jacobian", (J, solution), solution)
     return (J, solution) if return_solution else J
 
 
-def _validate(robot, rotation, translation, initial_guess) -> None:
-    """The boundary checks of `solve`, without solving."""
-    check_actuation("tip_jacobian", robot, rotation, translation)
-    n = robot.num_tubes
-    if isinstance(initial_guess, Solution):
-        initial_guess = initial_guess.base_twist_rate
-    if initial_guess is not None and jnp.shape(initial_guess) != (n,):
-        raise ValueError(
-            f"tip_jacobian: `initial_guess` must be a Solution or have shape ({n},); got "
-            f"shape {jnp.shape(initial_guess)}."
+@eqx.filter_jit
+def _compliance(robot, rotation, translation, loads, guess, options):
+    dtype = jnp.result_type(float)
+    rotation = jnp.asarray(rotation, dtype)
+    translation = jnp.asarray(translation, dtype)
+    sol = _solve_with(robot, rotation, translation, loads, guess, options)
+    x = jnp.where(sol.converged, _unknowns(sol, robot, True), 0.0)
+    wrench = jnp.concatenate([loads.tip_force, loads.tip_moment])
+
+    def build(w):
+        return (
+            rotation,
+            translation,
+            Loads(tip_force=w[:3], tip_moment=w[3:], gravity=loads.gravity),
         )
+
+    C = _implicit_pose_jacobian(robot, options["integrator"], build, wrench, x, sol.tip_rotation)
+    return jnp.where(sol.converged, C, jnp.nan), sol
+
+
+def compliance(
+    robot: Robot,
+    rotation: ArrayLike,
+    translation: ArrayLike | None = None,
+    *,
+    tip_force: ArrayLike | None = None,
+    tip_moment: ArrayLike | None = None,
+    gravity: ArrayLike | None = None,
+    initial_guess: Solution | ArrayLike | None = None,
+    integrator: AbstractIntegrator = FixedSteps(),
+    rtol: float | None = None,
+    atol: float | None = None,
+    max_steps: int = 40,
+    return_solution: bool = False,
+    throw: bool = False,
+    **solve_options,
+):
+    r"""The $6\times6$ compliance of the tip: $C = \partial(p, \theta)/\partial(f, l)$.
+
+    Rows: the tip position (m) and the rotation vector of the tip frame (rad), world
+    frame; columns: the tip force (N) and the tip moment (N m), world frame. So a small
+    extra wrench $(\delta f, \delta l)$ moves the tip by $C_{pf}\,\delta f + C_{pl}\,
+    \delta l$ and turns it by $C_{\theta f}\,\delta f + C_{\theta l}\,\delta l$. Evaluated at
+    the equilibrium under the given loads (default: none), by implicit differentiation
+    through the root (one forward-mode pass, no finite differences).
+
+    **Arguments:** as for [`solve`][], plus `return_solution` and `throw` as for
+    [`tip_jacobian`][].
+
+    **Returns:** `C` of shape `(6, 6)`, or `(C, solution)`.
+
+    Works under `jax.jit` and `jax.vmap`.
+    """
+    translation, loads = _resolve(
+        "compliance", robot, rotation, translation, initial_guess, tip_force, tip_moment, gravity
+    )
+    if loads is None:
+        dtype = jnp.result_type(float)
+        zero = jnp.zeros(3, dtype)
+        loads = Loads(tip_force=zero, tip_moment=zero, gravity=zero)
+    options = dict(
+        integrator=integrator, rtol=rtol, atol=atol, max_steps=int(max_steps), **solve_options
+    )
+    C, solution = _compliance(robot, rotation, translation, loads, initial_guess, options)
+    if throw:
+        C, solution = _raise_unless_converged("compliance", (C, solution), solution)
+    return (C, solution) if return_solution else C

@@ -78,14 +78,43 @@ class Robot(eqx.Module):
         """Total length $L_i$ of each tube, m."""
         return jnp.stack([t.length for t in self.tubes])
 
+    def is_valid(self):
+        """Every tube's parameters in range, as one JAX boolean (traced inside `jit`)."""
+        ok = jnp.asarray(True)
+        for tube in self.tubes:
+            ok = ok & tube.is_valid()
+        return ok
+
+
+#: Tube tips (and other cuts) closer than this fraction of the longest tube are flush: the
+#: same cut of the backbone. Lengths computed from measurements or sums of parts rarely come
+#: out equal to the last bit (0.0499999... against 0.0500000...2 m).
+FLUSH_TOLERANCE = 1e-9
+
+
+def flush_tolerance(robot: Robot):
+    """Absolute tolerance (m) below which two arc lengths of `robot` count as equal."""
+    return FLUSH_TOLERANCE * jnp.max(robot.lengths)
+
+
+def tip_arc_lengths(robot: Robot, translation: TubeVector) -> TubeVector:
+    r"""Arc length $\ell_i = \beta_i + L_i$ of each tube's tip, with an inner tip that lies
+    behind the next outer one by less than `flush_tolerance` moved onto it (flush)."""
+    tips = translation + robot.lengths
+    out = [tips[-1]]
+    for i in range(robot.num_tubes - 2, -1, -1):
+        out.append(jnp.maximum(tips[i], out[-1]))
+    return jnp.stack(out[::-1])
+
 
 class Sections(eqx.Module):
     r"""The backbone $[0, \ell]$ cut at every point where the integrand changes.
 
     The cuts are $s = 0$, each tube's tip $\beta_i + L_i$ and each precurvature breakpoint
     $\beta_i + b_{ik}$, clipped to $[0, \ell]$ with $\ell$ the innermost tube's tip and
-    sorted. They are exact functions of $\beta$ (no grid snapping), so the shape is
-    differentiable in the translations. Sections of zero length are harmless.
+    sorted; cuts closer than `flush_tolerance` are merged (the section between them has zero
+    length and is skipped). They are exact functions of $\beta$ (no grid snapping), so the
+    shape is differentiable in the translations. Sections of zero length are harmless.
     """
 
     lower: Float[Array, " sections"]
@@ -95,7 +124,7 @@ class Sections(eqx.Module):
 
 def sections(robot: Robot, translation: TubeVector) -> Sections:
     """Cut the backbone of `robot` at translation `translation` into sections."""
-    tips = translation + robot.lengths
+    tips = tip_arc_lengths(robot, translation)
     end = tips[0]
     # A breakpoint known (while tracing) to lie at a tube's base is behind s = 0 and cannot
     # cut a section: dropping it saves a section of integration.
@@ -107,18 +136,39 @@ def sections(robot: Robot, translation: TubeVector) -> Sections:
             breakpoints = breakpoints[np.flatnonzero(known > 0)]
         cuts.append(translation[i] + breakpoints)
     cuts = jnp.sort(jnp.clip(jnp.concatenate(cuts), 0.0, end))
+    tolerance = flush_tolerance(robot).astype(tips.dtype)
+    # Cuts within the tolerance of the end are the end (the backbone ends exactly at the
+    # innermost tip); the others merge onto the cut before them.
+    cuts = jnp.where(end - cuts <= tolerance, end, cuts)
+    merged = [cuts[0]]
+    for k in range(1, cuts.shape[0]):
+        merged.append(jnp.where(cuts[k] - merged[-1] <= tolerance, merged[-1], cuts[k]))
+    cuts = jnp.stack(merged)
     lower, upper = cuts[:-1], cuts[1:]
     middle = 0.5 * (lower + upper)
     present = middle[:, None] < tips[None, :]
     return Sections(lower=lower, upper=upper, present=present)
 
 
+def _pair(a: float, b: float) -> tuple[str, str]:
+    """`a` and `b` printed with just enough digits to tell them apart."""
+    for digits in range(6, 18):
+        sa, sb = f"{a:.{digits}g}", f"{b:.{digits}g}"
+        if sa != sb:
+            return sa, sb
+    return sa, sb
+
+
 def actuation_violations(robot: Robot, rotation, translation) -> list[str]:
-    """Messages for every constraint a concrete actuation breaks (empty if valid)."""
+    """Messages for every constraint a concrete actuation breaks (empty if valid).
+
+    Lengths are compared with the tolerance `flush_tolerance(robot)`: tips that differ by
+    less are flush."""
     n = robot.num_tubes
     alpha = np.asarray(rotation, dtype=float)
     beta = np.asarray(translation, dtype=float)
     lengths = np.asarray(robot.lengths, dtype=float)
+    tol = FLUSH_TOLERANCE * float(np.max(lengths))
     messages = []
     for name, value in (("rotation", alpha), ("translation", beta)):
         if value.shape != (n,):
@@ -135,25 +185,26 @@ def actuation_violations(robot: Robot, rotation, translation) -> list[str]:
     if messages:
         return messages
     tips = beta + lengths
-    if beta[-1] > 0:
+    if beta[-1] > tol:
         messages.append(
             f"translation of tube {n} (outermost) is {beta[-1]:.6g} m; it must be <= 0 "
             "(the base lies at or behind the constraint point s = 0)."
         )
     for i in range(n - 1):
-        if beta[i] > beta[i + 1]:
+        if beta[i] > beta[i + 1] + tol:
+            a, b = _pair(beta[i], beta[i + 1])
             messages.append(
-                f"translation of tube {i + 1} ({beta[i]:.6g} m) must be <= that of tube "
-                f"{i + 2} ({beta[i + 1]:.6g} m): an inner tube's base lies behind the next "
-                "outer one's."
+                f"translation of tube {i + 1} ({a} m) must be <= that of tube "
+                f"{i + 2} ({b} m): an inner tube's base lies behind the next outer one's."
             )
-        if tips[i] < tips[i + 1]:
+        if tips[i] < tips[i + 1] - tol:
+            a, b = _pair(tips[i], tips[i + 1])
             messages.append(
-                f"tip of tube {i + 1} (s = {tips[i]:.6g} m) must be at or beyond the tip of "
-                f"tube {i + 2} (s = {tips[i + 1]:.6g} m): increase translation[{i}] or "
-                f"decrease translation[{i + 1}]."
+                f"tip of tube {i + 1} (s = {a} m) must be at or beyond the tip of "
+                f"tube {i + 2} (s = {b} m; tips within {tol:.3g} m count as flush): "
+                f"increase translation[{i}] or decrease translation[{i + 1}]."
             )
-    if tips[-1] < 0:
+    if tips[-1] < -tol:
         messages.append(
             f"tip of tube {n} (outermost) is at s = {tips[-1]:.6g} m, behind the constraint "
             f"point: translation[{n - 1}] must be >= {-lengths[-1]:.6g} m."
@@ -164,9 +215,10 @@ def actuation_violations(robot: Robot, rotation, translation) -> list[str]:
 def actuation_is_valid(robot: Robot, rotation: TubeVector, translation: TubeVector):
     """The same constraints as `actuation_violations`, as a traced boolean."""
     tips = translation + robot.lengths
+    tol = flush_tolerance(robot)
     ok = jnp.all(jnp.isfinite(rotation)) & jnp.all(jnp.isfinite(translation))
-    ok = ok & (translation[-1] <= 0) & (tips[-1] >= 0)
+    ok = ok & (translation[-1] <= tol) & (tips[-1] >= -tol)
     if robot.num_tubes > 1:
-        ok = ok & jnp.all(translation[:-1] <= translation[1:])
-        ok = ok & jnp.all(tips[:-1] >= tips[1:])
+        ok = ok & jnp.all(translation[:-1] <= translation[1:] + tol)
+        ok = ok & jnp.all(tips[:-1] >= tips[1:] - tol)
     return ok

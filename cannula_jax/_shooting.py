@@ -1,6 +1,9 @@
-r"""Newton shooting on the torsional moments at the constraint point.
+r"""Newton shooting on the boundary values at the constraint point.
 
-**Unknowns.** $\zeta_i = u_{iz}(0) - \tau_i(0) = m_i(0)/(G_iJ_i)$ for every tube, 1/m.
+**Unknowns** $x$. The base twist rates $\zeta_i = u_{iz}(0) - \tau_i(0) = m_i(0)/(G_iJ_i)$ of
+every tube, 1/m; with loads also the bending part of the internal moment at $s = 0$,
+$\mu(0) = S\,(x_{n+1}, x_{n+2})$ (N m, in $F(0) = I$, i.e. world axes), scaled by
+$S = \sum_i E_iI_i$ so that all unknowns are curvatures in 1/m.
 
 **Transmissions.** Behind $s = 0$ tube $i$ is held straight, so no bending acts on it and
 its torsional moment is constant, $m_i(0)$. Its material frame therefore turns by
@@ -24,39 +27,63 @@ moment. The paper prints $\dot\theta_i(\ell) = 0$ for relative angles, which is 
 condition only when all tubes end together with equal end torsions (e.g. circular
 tubes); with helices, $\dot\theta_i(\ell) = \tau_i - \tau_n \ne 0$.
 
-**Residual.** $r_i(\zeta) = m_i(\ell_i)/(G_iJ_i)$, read at the end of the integration
-(tube $i$'s moment is frozen beyond its tip). $n$ equations, $n$ unknowns; Newton's method
-(`optimistix.Newton`) with forward-mode linearisation through the integrator, and
-implicit differentiation of the root for derivatives with respect to the design and the
-actuation.
+**Tip conditions** $c(y)$, the residual read at the end of the integration (a tube's moment
+freezes beyond its tip): $c_i = m_i/(G_iJ_i)$ for $i \ge 2$; without loads also $c_1 =
+m_1/(G_1J_1)$; with a tip moment $l$ (world) acting on the innermost tip, with
+$b = F(\ell_1)^\top l$ its components in $F$'s axes,
+$c_1 = (m_1 - b_z)/(G_1J_1)$ and $(c_{n+1}, c_{n+2}) = (\mu - b_{xy})/S$, i.e.
+$m(\ell_1) = l$. As many equations as unknowns. $c$ is linear in the state, so the
+same function applied to a tangent gives a column of the Jacobian (and, along $s$, the
+focal determinant of `_stability`).
 
-**Initial guess.** Torsionally rigid tubes ($GJ \to \infty$) keep $\psi_i(s) = \alpha_i +
-\int \tau_i$; integrating $m_i' = -E_iI_i\kappa_iu_{iy}$ along that shape and asking for
-$m_i(\ell_i) = 0$ gives $\zeta_i^{(0)} = \frac{1}{G_iJ_i}\int_0^{\ell_i} E_iI_i\kappa_iu_{iy}\,ds$,
-exact to first order in $1/GJ$.
+**Newton.** The Jacobian $\partial c(y(\ell))/\partial x$ comes from the variational
+equations, the field's own linearisation (`jax.linearize`) applied to the tangents
+$\partial y/\partial x_j$: the exact derivative of the discrete integration. `newton_step`
+takes one undamped Newton step (that of `optimistix.Newton`) and also returns the focal
+determinant's minimum (the stability margin at the iterate) and the energy, so a search
+over starts knows both without another pass. The derivatives of the root with respect to
+the design, the actuation and the loads come from the implicit function theorem on $c$
+(optimistix's implicit adjoint, in `_solve`).
 """
-
-import functools
 
 import jax
 import jax.numpy as jnp
-import optimistix as optx
 
-from ._custom_types import TubeVector
 from ._integrator import AbstractIntegrator, integrate
 from ._robot import Robot, sections
-from ._vector_field import SectionData, ShootingState, section_data, shooting_field
+from ._vector_field import Field, SectionData, State
 
 
-def stacked_sections(robot: Robot, translation: TubeVector) -> SectionData:
+def stacked_sections(robot: Robot, translation) -> SectionData:
+    """The sections of `_robot.sections` with each tube's precurvature at their middles,
+    stacked along a leading axis (what `integrate` scans over)."""
     cut = sections(robot, translation)
-    return jax.vmap(lambda lo, up, pr: section_data(robot, translation, lo, up, pr))(
-        cut.lower, cut.upper, cut.present
+    middle = 0.5 * (cut.lower + cut.upper)
+    kappa, tau = [], []
+    for i, tube in enumerate(robot.tubes):
+        k, t = jax.vmap(tube.precurvature)(middle - translation[i])
+        kappa.append(jnp.asarray(k, cut.lower.dtype))
+        tau.append(jnp.asarray(t, cut.lower.dtype))
+    return SectionData(
+        lower=cut.lower,
+        upper=cut.upper,
+        present=cut.present.astype(cut.lower.dtype),
+        kappa=jnp.stack(kappa, axis=-1),
+        tau=jnp.stack(tau, axis=-1),
     )
 
 
-def base_twist(robot: Robot, rotation, translation, zeta) -> TubeVector:
-    """$\\psi_i(0)$ from the base rotation and the transmission's twist."""
+def num_unknowns(robot: Robot, loaded: bool) -> int:
+    return robot.num_tubes + (2 if loaded else 0)
+
+
+def bending_scale(field: Field):
+    r"""$S = \sum_i E_iI_i$, N m^2: the scale of the moment unknowns."""
+    return jnp.sum(field.EI)
+
+
+def base_twist(robot: Robot, rotation, translation, zeta):
+    r"""$\psi_i(0) = \alpha_i - \beta_i\zeta_i + \int_0^{-\beta_i}\tau_i$."""
     builtin = jnp.stack(
         [
             tube.precurvature.torsion_integral(-translation[i]).astype(zeta.dtype)
@@ -66,49 +93,230 @@ def base_twist(robot: Robot, rotation, translation, zeta) -> TubeVector:
     return rotation - translation * zeta + builtin
 
 
-def _make_args(robot, translation):
-    return lambda section: (robot, translation, section)
-
-
-def residual(zeta, args) -> TubeVector:
-    robot, rotation, translation, integrator, secs = args
-    GJ = robot.torsional_stiffness
-    psi0 = base_twist(robot, rotation, translation, zeta)
-    y0 = ShootingState(cos=jnp.cos(psi0), sin=jnp.sin(psi0), torque=GJ * zeta)
-    y1, _ = integrate(
-        integrator, shooting_field, y0, secs, _make_args(robot, translation), save=False
+def start_state(field: Field, rotation, x, *, kinematics=False, energy=False) -> State:
+    """The state at $s = 0$ for the unknowns `x`."""
+    n = field.n
+    zeta = x[:n]
+    psi0 = base_twist(field.robot, rotation, field.translation, zeta)
+    zero = jnp.zeros_like(zeta[0])
+    loaded = field.loaded
+    return State(
+        cos=jnp.cos(psi0),
+        sin=jnp.sin(psi0),
+        torque=field.GJ * zeta,
+        moment=bending_scale(field) * x[n:] if loaded else None,
+        frame=jnp.eye(3, dtype=zero.dtype) if (loaded or kinematics) else None,
+        position=jnp.zeros(3, zero.dtype) if kinematics else None,
+        twist=psi0 if kinematics else None,
+        energy=zero if energy else None,
+        work=zero if (energy and loaded) else None,
     )
-    return y1.torque / GJ
 
 
-def rigid_guess(robot, rotation, translation, integrator, secs) -> TubeVector:
-    zero = jnp.zeros_like(rotation)
-    psi0 = base_twist(robot, rotation, translation, zero)
-    y0 = ShootingState(cos=jnp.cos(psi0), sin=jnp.sin(psi0), torque=zero)
-    field = functools.partial(shooting_field, rigid=True)
-    y1, _ = integrate(integrator, field, y0, secs, _make_args(robot, translation), save=False)
-    return -y1.torque / robot.torsional_stiffness
+def conditions(field: Field, y: State):
+    """The tip conditions $c(y)$ (linear in `y`; zero at an equilibrium)."""
+    out = y.torque / field.GJ
+    if field.loaded:
+        b = y.frame.T @ field.loads.tip_moment
+        scale = bending_scale(field)
+        out = out.at[0].add(-b[2] / field.GJ[0])
+        out = jnp.concatenate([out, (y.moment - b[:2]) / scale])
+    return out
 
 
-def find_root(
-    robot: Robot,
+def _shooting_part(y: State, loaded: bool) -> State:
+    """The part of the state the tip conditions depend on (what tangents are needed of)."""
+    return State(
+        cos=y.cos,
+        sin=y.sin,
+        torque=y.torque,
+        moment=y.moment,
+        frame=y.frame if loaded else None,
+    )
+
+
+def _join(shooting: State, full: State, loaded: bool) -> State:
+    return State(
+        cos=shooting.cos,
+        sin=shooting.sin,
+        torque=shooting.torque,
+        moment=shooting.moment,
+        frame=shooting.frame if loaded else full.frame,
+        position=full.position,
+        twist=full.twist,
+        energy=full.energy,
+        work=full.work,
+    )
+
+
+def _rows(a):
+    """A small matrix as nested lists of scalars (for the unrolled algebra below)."""
+    return [[a[i, j] for j in range(a.shape[1])] for i in range(a.shape[0])]
+
+
+# --- small dense linear algebra on lists of scalars ------------------------------------
+
+
+def det(a):
+    """Determinant of a small matrix given as nested lists of scalars."""
+    n = len(a)
+    if n == 1:
+        return a[0][0]
+    if n == 2:
+        return a[0][0] * a[1][1] - a[0][1] * a[1][0]
+    if n == 3:
+        return (
+            a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
+            - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+            + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])
+        )
+    return eliminate(a, None)[1]
+
+
+def eliminate(a, rhs):
+    """Gaussian elimination with partial pivoting, unrolled: `(x, det)` for `a x = rhs`."""
+    n = len(a)
+    a = [list(row) for row in a]
+    rhs = None if rhs is None else list(rhs)
+    sign = jnp.ones_like(a[0][0])
+    for k in range(n):
+        for i in range(k + 1, n):
+            swap = jnp.abs(a[i][k]) > jnp.abs(a[k][k])
+            a[k], a[i] = (
+                [jnp.where(swap, x, y) for x, y in zip(a[i], a[k])],
+                [jnp.where(swap, y, x) for x, y in zip(a[i], a[k])],
+            )
+            if rhs is not None:
+                rhs[k], rhs[i] = jnp.where(swap, rhs[i], rhs[k]), jnp.where(swap, rhs[k], rhs[i])
+            sign = jnp.where(swap, -sign, sign)
+        for i in range(k + 1, n):
+            factor = a[i][k] / a[k][k]
+            a[i] = [a[i][j] - factor * a[k][j] for j in range(n)]
+            if rhs is not None:
+                rhs[i] = rhs[i] - factor * rhs[k]
+    determinant = sign
+    for k in range(n):
+        determinant = determinant * a[k][k]
+    if rhs is None:
+        return None, determinant
+    x = [None] * n
+    for k in reversed(range(n)):
+        acc = rhs[k] - sum(a[k][j] * x[j] for j in range(k + 1, n))
+        x[k] = acc / a[k][k]
+    return x, determinant
+
+
+# --- one pass of the backbone ----------------------------------------------------------
+
+
+def shoot(
+    field: Field,
     rotation,
-    translation,
-    guess,
-    integrator: AbstractIntegrator,
+    x,
     secs: SectionData,
-    rtol: float,
-    atol: float,
-    max_steps: int,
+    integrator: AbstractIntegrator,
+    substeps,
+    *,
+    tangents: bool = False,
+    kinematics: bool = False,
+    energy: bool = False,
+    save: bool = False,
+    active=None,
+    differentiable: bool = True,
 ):
-    args = (robot, rotation, translation, integrator, secs)
-    solver = optx.Newton(rtol=rtol, atol=atol)
-    return optx.root_find(
-        residual,
-        solver,
-        guess,
-        args=args,
-        max_steps=max_steps,
-        throw=False,
-        adjoint=optx.ImplicitAdjoint(),
+    r"""Integrate the backbone from the unknowns `x`.
+
+    With `tangents`, also the variational equations for $\partial y/\partial x_j$ (the
+    tip conditions' Jacobian) and the focal determinant's minimum along $s$ (`margin`,
+    1 at $s = 0$; see `_stability`). Returns `(end, jacobian, margin, saved)`: the state at
+    the innermost tip, the `(k, k)` Jacobian of the tip conditions (or None), the margin
+    (or None) and the saved states (or None).
+    """
+    loaded = field.loaded
+    k = x.shape[0]
+
+    def start(x):
+        return start_state(field, rotation, x, kinematics=kinematics, energy=energy)
+
+    if not tangents:
+        y1, ys, _ = integrate(
+            integrator,
+            field,
+            start(x),
+            secs,
+            substeps=substeps,
+            save=save,
+            active=active,
+            differentiable=differentiable,
+        )
+        return y1, None, None, ys
+
+    y0, start_linear = jax.linearize(start, x)
+    # The tangents in the k unit directions, stacked along a leading axis: the linearised
+    # field is applied to all of them at once (as jax.jacfwd does), the primal once.
+    T0 = jax.vmap(lambda u: _shooting_part(start_linear(u), loaded))(jnp.eye(k, dtype=x.dtype))
+
+    def variational(s, yT, section):
+        y, T = yT
+        dy, linear = jax.linearize(
+            lambda q: field(s, _join(q, y, loaded), section), _shooting_part(y, loaded)
+        )
+        # Only the shooting part of each tangent's derivative is kept: XLA drops the rest.
+        return dy, jax.vmap(lambda t: _shooting_part(linear(t), loaded))(T)
+
+    def jacobian_of(T):
+        return jax.vmap(lambda t: conditions(field, t))(T).T  # rows: conditions
+
+    def observe(yT, margin):
+        return jnp.minimum(margin, det(_rows(jacobian_of(yT[1]))))
+
+    (y1, T1), ys, margin = integrate(
+        integrator,
+        variational,
+        (y0, T0),
+        secs,
+        substeps=substeps,
+        save=save,
+        observe=observe,
+        acc0=jnp.ones((), x.dtype),
+        active=active,
+        differentiable=differentiable,
     )
+    return y1, jacobian_of(T1), margin, (None if ys is None else ys[0])
+
+
+def total_energy(field: Field, x, end: State):
+    """Elastic energy (with the transmissions' torsion) and the work of the forces, J."""
+    zeta = x[: field.n]
+    transmission = jnp.sum(0.5 * field.GJ * zeta**2 * (-field.translation))
+    work = end.work if end.work is not None else jnp.zeros_like(end.energy)
+    return end.energy + transmission, work
+
+
+def newton_step(field, rotation, x, secs, integrator, substeps, rtol, atol, active=None):
+    """One undamped Newton step from `x`, without derivatives through it.
+
+    Returns `(new, small, finite, margin, potential)`: the next iterate, whether the step
+    was below the tolerance, whether everything stayed finite, and the stability margin and
+    potential energy (elastic minus the work of the forces) at `x`.
+    """
+    end, jac, margin, _ = shoot(
+        field,
+        rotation,
+        x,
+        secs,
+        integrator,
+        substeps,
+        tangents=True,
+        energy=True,
+        active=active,
+        differentiable=False,
+    )
+    r = conditions(field, end)
+    delta, _ = eliminate(_rows(jac), [r[i] for i in range(r.shape[0])])
+    delta = jnp.stack(delta)
+    new = x - delta
+    finite = jnp.all(jnp.isfinite(new))
+    small = jnp.all(jnp.abs(delta) < atol + rtol * jnp.abs(new))
+    elastic, work = total_energy(field, x, end)
+    return new, small, finite, margin, elastic - work

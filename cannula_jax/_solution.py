@@ -19,6 +19,12 @@ class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "The shooting residual (tube-end torsional moments) of the returned shape is larger "
         "than the tolerance: the root find stopped without converging."
     )
+    invalid_parameters = (
+        "A tube parameter is out of range (a non-positive diameter, modulus, length or "
+        "density, an inner diameter not below the outer one, a Poisson ratio outside "
+        "(-1, 0.5], a precurvature start outside the tube, or a non-finite value): build "
+        "the robot outside jit to get the field by name."
+    )
 
 
 class ConvergenceError(RuntimeError):
@@ -46,22 +52,36 @@ class Solution(eqx.Module):
     - `twist`: `(k, n)` absolute twist angles $\psi_i(s)$ of each tube's material frame,
       rad ($\psi_i' = u_{iz}$). Beyond tube $i$'s tip the value is held at the tip's.
     - `torque`: `(k, n)` torsional moments $m_i(s) = G_iJ_i(u_{iz} - \tau_i)$, N m.
+    - `moment`: `(k, 3)` the total internal moment $m(s)$ in world coordinates, N m (the
+      moment the distal part exerts on the proximal one; its bending part is zero without
+      loads).
     - `present`: `(k, n)` whether tube $i$ is present at `s`.
     - `tip_position`: `(3,)`, m. `tip_rotation`: `(3, 3)`.
     - `base_torque`: `(n,)` $G_iJ_i(u_{iz}(0) - \tau_i(0))$, the torsional moment in
       each tube's straight transmission, N m (what the actuator applies).
     - `base_twist_rate`: `(n,)` $u_{iz}(0) - \tau_i(0)$, 1/m: the shooting unknowns.
-      Pass a `Solution` (or these) as `initial_guess` to warm-start another solve.
+      Pass a `Solution` as `initial_guess` to warm-start another solve.
+    - `base_force`, `base_moment`: `(3,)` the internal force $n(0)$ and moment $m(0)$ at
+      the constraint point, world frame, N and N m (what the actuation unit must react;
+      zero force without loads).
     - `energy`: total elastic energy, J (bending and torsion for $s \ge 0$, torsion of
       the transmissions; the constant bending energy of curved parts held straight
       behind $s = 0$ is not included).
-    - `residual`: `(n,)` the tube-end conditions $u_{iz}(\ell_i) - \tau_i(\ell_i)$, 1/m.
+    - `work`: the work of the tip force and of gravity, $f\cdot p(\ell_1) +
+      \sum_i\int q_i\cdot p\,ds$, J (0 without loads). `potential_energy` =
+      `energy - work` is what a stable equilibrium minimises locally (a tip moment has no
+      potential and is not included).
+    - `residual`: the tip conditions, 1/m: `(n,)` tube-end torsions without loads,
+      `(n + 2,)` with loads (the last two: the bending moment at the tip minus the tip
+      moment, divided by $\sum E_iI_i$).
     - `converged`: bool. `result`: a [`RESULTS`][] code. `num_steps`: Newton iterations
-      (all starts tried, plus the final one; see `branch` in [`solve`][]).
+      (all starts tried, plus the final polish; see `branch` in [`solve`][]).
     - `stable`: bool, whether the equilibrium is a strict local minimum of the energy
       (the conjugate-point test of `_stability`; False if not converged).
-    - `stability_margin`: $\min_\ell \det\partial r(\ell)/\partial\zeta$, positive iff
+    - `stability_margin`: $\min_\ell \det\partial c(\ell)/\partial x$, positive iff
       stable, 1 for a straight robot, 0 where equilibria fold; differentiable.
+    - `multistable`: bool, whether the branch choice saw another stable equilibrium at this
+      actuation (so the robot may rest on either; see `branch` in [`solve`][]).
     """
 
     s: Float[Array, " points"]
@@ -69,16 +89,21 @@ class Solution(eqx.Module):
     rotation: Float[Array, "points 3 3"]
     twist: Float[Array, "points tubes"]
     torque: Float[Array, "points tubes"]
+    moment: Float[Array, "points 3"]
     present: Bool[Array, "points tubes"]
     base_torque: TubeVector
     base_twist_rate: TubeVector
+    base_force: Float[Array, " 3"]
+    base_moment: Float[Array, " 3"]
     energy: Scalar
-    residual: TubeVector
+    work: Scalar
+    residual: Float[Array, " conditions"]
     converged: BoolScalar
     result: RESULTS
     num_steps: IntScalar
     stable: BoolScalar
     stability_margin: Scalar
+    multistable: BoolScalar
 
     @property
     def tip_position(self) -> Float[Array, "*batch 3"]:
@@ -92,6 +117,11 @@ class Solution(eqx.Module):
     def base_twist(self) -> Float[Array, "*batch tubes"]:
         r"""$\psi_i(0)$, the twist angle of each tube at the constraint point, rad."""
         return self.twist[..., 0, :]
+
+    @property
+    def potential_energy(self) -> Float[Array, "*batch"]:
+        """Elastic energy minus the work of the tip force and gravity, J."""
+        return self.energy - self.work
 
     @property
     def message(self) -> str:

@@ -6,100 +6,127 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 
 from ._custom_types import ArrayLike, IntScalar
-from ._integrator import AbstractIntegrator, FixedSteps, integrate
+from ._guess import start_table
+from ._integrator import AbstractIntegrator, FixedSteps
+from ._loads import Loads, internal_force, make_loads
 from ._precurvature import _concrete
-from ._robot import Robot, actuation_is_valid, actuation_violations
-from ._shooting import base_twist, find_root, rigid_guess, stacked_sections
+from ._robot import Robot, actuation_is_valid, actuation_violations, tip_arc_lengths
+from ._search import lanes
+from ._shooting import (
+    base_twist,
+    bending_scale,
+    conditions,
+    shoot,
+    stacked_sections,
+)
 from ._solution import RESULTS, ConvergenceError, Solution, UnstableEquilibriumWarning
-from ._stability import focal_determinant, stability_margin
-from ._vector_field import FullState, full_field, rotation_z
+from ._vector_field import Field, rotation_z
+
+#: Lumped-model minima tried as starts by the branch choice (see `_guess`).
+PRIMARY_STARTS = 4
 
 
-def _default_tolerance(dtype) -> float:
+def default_tolerance(dtype) -> float:
     # Residuals are twist rates in 1/m (typically 1-100). In float32 the integration
     # itself is only good to ~1e-6 relative, so asking for more never terminates.
     return 1e-10 if jnp.finfo(dtype).bits >= 64 else 1e-4
 
 
-def retry_shifts(num_tubes: int, dtype) -> np.ndarray:
-    """The base-rotation shifts tried, in order, when the first equilibrium is unstable:
-    each outer tube alone by +-pi/2, +-pi/4, +-3 pi/4."""
-    rows = []
-    for angle in (np.pi / 2, np.pi / 4, 3 * np.pi / 4):
-        for j in range(1, num_tubes):
-            for sign in (1.0, -1.0):
-                row = np.zeros(num_tubes)
-                row[j] = sign * angle
-                rows.append(row)
-    return np.asarray(rows, dtype=dtype).reshape(-1, num_tubes)
+def prepare(robot: Robot, rotation, translation, loads: Loads | None):
+    """Validity, stand-ins for invalid inputs, the field and the sections of one
+    configuration (shared by `solve` and `solve_batch`)."""
+    dtype = jnp.result_type(float)
+    rotation = jnp.asarray(rotation, dtype)
+    translation = jnp.asarray(translation, dtype)
+    actuation_ok = actuation_is_valid(robot, rotation, translation)
+    parameters_ok = robot.is_valid()
+    # An invalid element still runs (an invalid actuation with a harmless stand-in) so that
+    # a batch keeps its shape; it is flagged and its outputs are NaN. Out-of-range tube
+    # parameters are only flagged: their element's numbers are garbage, never a batch's.
+    ok = actuation_ok & parameters_ok
+    translation = jnp.where(ok, translation, jnp.zeros_like(translation))
+    rotation = jnp.where(ok, rotation, jnp.zeros_like(rotation))
+    field = Field(robot, translation, loads)
+    return actuation_ok, parameters_ok, rotation, field, stacked_sections(robot, translation)
 
 
-def _attempt(robot, rotation, translation, guess, integrator, secs, rtol, atol, max_steps):
-    """One Newton solve and its stability, with no derivatives (used to choose a branch)."""
-    robot, rotation, translation, guess = jax.lax.stop_gradient(
-        (robot, rotation, translation, guess)
+def unknowns_from_guess(robot: Robot, guess, loaded: bool, dtype):
+    """The shooting unknowns from a `Solution` or an array (twist rates, and with loads
+    the base bending moment over $\\sum E_iI_i$; missing moment unknowns are zero)."""
+    n = robot.num_tubes
+    if guess is None:
+        return None
+    if isinstance(guess, Solution):
+        zeta = jnp.asarray(guess.base_twist_rate, dtype)
+        if not loaded:
+            return zeta
+        scale = sum(t.bending_stiffness for t in robot.tubes)
+        return jnp.concatenate([zeta, jnp.asarray(guess.base_moment[:2], dtype) / scale])
+    guess = jnp.asarray(guess, dtype)
+    if loaded and guess.shape == (n,):
+        guess = jnp.concatenate([guess, jnp.zeros(2, dtype)])
+    return guess
+
+
+class _Options(eqx.Module):
+    """The static settings of a solve (hashable, no arrays)."""
+
+    integrator: AbstractIntegrator
+    rtol: float = eqx.field(static=True)
+    atol: float = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+    branch: str = eqx.field(static=True)
+    warm: bool = eqx.field(static=True)
+
+
+def _search(inputs):
+    """The branch choice for one configuration, without derivatives: `(x, aux)`."""
+    robot, rotation, translation, loads, guess, options = inputs[:6]
+    actuation_ok, parameters_ok, rotation, field, secs = prepare(
+        robot, rotation, translation, loads
     )
-    root = find_root(robot, rotation, translation, guess, integrator, secs, rtol, atol, max_steps)
-    det = focal_determinant(robot, rotation, translation, root.value, integrator, secs)
-    ok = (RESULTS.promote(root.result) == RESULTS.successful) & jnp.all(jnp.isfinite(root.value))
-    return root.value, ok, stability_margin(det), root.stats["num_steps"]
-
-
-def _choose_branch(robot, rotation, translation, guess, integrator, secs, rtol, atol, max_steps):
-    """Base twist rates of a stable equilibrium if the starts find one.
-
-    The first start is `guess`; if Newton from it fails or lands on an unstable
-    equilibrium, the starts of `retry_shifts` are tried in order and the first stable
-    equilibrium is taken (failing that, the first converged one). Returns the twist rates
-    the index of the start they came from (0: `guess`) and the Newton steps of all starts.
-    """
-    # No derivatives flow through the choice (a while loop cannot be reverse-differentiated);
-    # the caller converges once more from the result with the implicit adjoint.
-    robot, rotation, translation, guess, secs = jax.lax.stop_gradient(
-        (robot, rotation, translation, guess, secs)
+    integrator = options.integrator
+    substeps = integrator.substeps(robot)
+    table, primary = start_table(field, rotation, secs, integrator, substeps, PRIMARY_STARTS)
+    if options.warm:
+        table = jnp.concatenate([guess[None], table])
+    found = lanes(
+        lambda e: (field, rotation, secs),
+        table[None],
+        primary[None],
+        (actuation_ok & parameters_ok)[None],
+        warm=options.warm,
+        branch=options.branch,
+        primary_slots=PRIMARY_STARTS,
+        integrator=integrator,
+        substeps=substeps,
+        rtol=options.rtol,
+        atol=options.atol,
+        max_steps=options.max_steps,
+        lanes=1,
     )
-    shifts = jnp.concatenate(
-        [jnp.zeros((1, robot.num_tubes), guess.dtype), retry_shifts(robot.num_tubes, guess.dtype)]
-    )
+    found = jax.tree.map(lambda v: v[0], found)
+    return found.pop("x"), found
 
-    def start(k):
-        # Computed only when the loop gets that far: the retries cost nothing when the
-        # first equilibrium is stable.
-        shifted = rigid_guess(robot, rotation + shifts[k], translation, integrator, secs)
-        return jnp.where(k == 0, guess, shifted)
 
-    # One loop for the first start and the retries, so that Newton is traced (and
-    # compiled) once.
-    def cond(carry):
-        k, _, ok, margin, _, _ = carry
-        return ~(ok & (margin > 0)) & (k < shifts.shape[0])
-
-    def body(carry):
-        k, zeta, ok, margin, taken, steps = carry
-        z, ok_k, margin_k, steps_k = _attempt(
-            robot, rotation, translation, start(k), integrator, secs, rtol, atol, max_steps
-        )
-        take = ok_k & ((margin_k > 0) | ~ok)
-        return (
-            k + 1,
-            jnp.where(take, z, zeta),
-            ok | ok_k,
-            jnp.where(take, margin_k, margin),
-            jnp.where(take, k, taken),
-            steps + steps_k,
-        )
-
-    init = (0, guess, jnp.zeros((), bool), jnp.full((), -jnp.inf, guess.dtype), 0, 0)
-    _, zeta, _, _, taken, steps = jax.lax.while_loop(cond, body, init)
-    return zeta, taken, steps
+def _conditions_at(x, aux, inputs):
+    """The tip conditions at `x`: the equation whose root `_search` finds."""
+    del aux
+    robot, rotation, translation, loads, _, options = inputs[:6]
+    _, _, rotation, field, secs = prepare(robot, rotation, translation, loads)
+    integrator = options.integrator
+    end, _, _, _ = shoot(field, rotation, x, secs, integrator, integrator.substeps(robot))
+    return conditions(field, end)
 
 
 def _solve_core(
     robot: Robot,
     rotation,
     translation,
+    loads: Loads | None,
     guess,
     integrator: AbstractIntegrator,
     rtol: float,
@@ -108,97 +135,100 @@ def _solve_core(
     branch: str,
 ) -> tuple[Solution, IntScalar]:
     """The solve, and the index of the start whose equilibrium was returned (0: the
-    initial guess; see `_choose_branch`)."""
+    warm start, or the lumped model's lowest minimum; see `_search`)."""
     dtype = jnp.result_type(float)
-    rotation = jnp.asarray(rotation, dtype)
-    translation = jnp.asarray(translation, dtype)
-    valid = actuation_is_valid(robot, rotation, translation)
-    # An invalid actuation still runs (with a harmless stand-in) so that a batch keeps
-    # its shape; the element is flagged below and its outputs are NaN.
-    safe_translation = jnp.where(valid, translation, jnp.zeros_like(translation))
-    safe_rotation = jnp.where(valid, rotation, jnp.zeros_like(rotation))
-    secs = stacked_sections(robot, safe_translation)
-    if guess is None:
-        guess = rigid_guess(robot, safe_rotation, safe_translation, integrator, secs)
-    guess = jnp.asarray(guess, dtype)
-    taken = search_steps = jnp.zeros((), int)
-    if branch == "stable":
-        # Choose the branch without derivatives, then converge once more from it with the
-        # implicit adjoint (one Newton step when already at the root), so that derivatives
-        # are those of the chosen equilibrium.
-        guess, taken, search_steps = _choose_branch(
-            robot,
-            safe_rotation,
-            safe_translation,
-            guess,
-            integrator,
-            secs,
-            rtol,
-            atol,
-            max_steps,
-        )
-    root = find_root(
-        robot, safe_rotation, safe_translation, guess, integrator, secs, rtol, atol, max_steps
+    options = _Options(integrator, rtol, atol, max_steps, branch, guess is not None)
+    # The branch is chosen by a search that is not differentiated (a while loop cannot be
+    # reverse-differentiated, and its iterates are no business of the derivatives); the
+    # root gets its derivatives from the implicit function theorem on the tip conditions
+    # (optimistix's implicit adjoint), so they are those of the chosen equilibrium.
+    x, found = optx.ImplicitAdjoint().apply(
+        _search,
+        _conditions_at,
+        (robot, rotation, translation, loads, guess, options),
+        frozenset(),
     )
-    zeta = root.value
-    det = focal_determinant(robot, safe_rotation, safe_translation, zeta, integrator, secs)
-    margin = stability_margin(det)
+    actuation_ok, parameters_ok, rotation, field, secs = prepare(
+        robot, rotation, translation, loads
+    )
+    robot, translation = field.robot, field.translation
+    substeps = integrator.substeps(robot)
 
-    GJ = robot.torsional_stiffness
-    psi0 = base_twist(robot, safe_rotation, safe_translation, zeta)
-    y0 = FullState(
-        twist=psi0,
-        cos=jnp.cos(psi0),
-        sin=jnp.sin(psi0),
-        torque=GJ * zeta,
-        position=jnp.zeros(3, dtype),
-        rotation=rotation_z(psi0[0]),
-        energy=jnp.zeros((), dtype),
-    )
-    y1, ys = integrate(
-        integrator,
-        full_field,
-        y0,
+    end, _, margin, ys = shoot(
+        field,
+        rotation,
+        x,
         secs,
-        lambda section: (robot, safe_translation, section),
+        integrator,
+        substeps,
+        tangents=True,
+        kinematics=True,
+        energy=True,
         save=True,
     )
+    n = robot.num_tubes
+    GJ = robot.torsional_stiffness
+    zeta = x[:n]
     points = integrator.points_per_section
     fractions = jnp.arange(1, points + 1, dtype=dtype) / points
     s = (secs.lower[:, None] + fractions[None, :] * (secs.upper - secs.lower)[:, None]).reshape(-1)
     s = jnp.concatenate([jnp.zeros((1,), dtype), s])
     stack = lambda first, rest: jnp.concatenate([first[None], rest])  # noqa: E731
-    tips = safe_translation + robot.lengths
+    tips = tip_arc_lengths(robot, translation)
 
-    residual = y1.torque / GJ
-    transmission = jnp.sum(0.5 * GJ * zeta**2 * (-safe_translation))
-    finite = jnp.all(jnp.isfinite(residual)) & jnp.all(jnp.isfinite(y1.position))
-    small = jnp.max(jnp.abs(residual)) <= 100 * (atol + rtol * jnp.max(jnp.abs(zeta)))
-    result = RESULTS.promote(root.result)
+    # The backbone: p, the innermost tube's frame R = F Rz(psi_1), psi_i, m_i and the world
+    # moment m = F (mu_x, mu_y, sum m_i), with s = 0 prepended.
+    frame, twist, torque = ys.frame, ys.twist, ys.torque
+    rotation_saved = frame @ jax.vmap(rotation_z)(twist[:, 0])
+    bending = ys.moment if ys.moment is not None else jnp.zeros((twist.shape[0], 2), dtype)
+    local = jnp.concatenate([bending, jnp.sum(torque, axis=-1, keepdims=True)], axis=-1)
+    moment = jnp.einsum("kij,kj->ki", frame, local)
+    scale = bending_scale(field)
+    base_bending = scale * x[n:] if field.loaded else jnp.zeros(2, dtype)
+    base_moment = jnp.concatenate([base_bending, jnp.sum(GJ * zeta)[None]])
+    base_force = jnp.zeros(3, dtype)
+    if field.loaded:
+        beyond = (field.tips > 0).astype(dtype)
+        base_force = internal_force(loads, field.line_mass, field.tips, beyond, 0.0)
+    psi0 = base_twist(robot, rotation, translation, zeta)
+
+    residual = conditions(field, end)
+    transmission = jnp.sum(0.5 * GJ * zeta**2 * (-translation))
+    energy = end.energy + transmission
+    work = end.work if end.work is not None else jnp.zeros((), dtype)
+    finite = jnp.all(jnp.isfinite(residual)) & jnp.all(jnp.isfinite(end.position))
+    small = jnp.max(jnp.abs(residual)) <= 100 * (atol + rtol * jnp.max(jnp.abs(x)))
+    result = RESULTS.where(found["converged"], RESULTS.successful, RESULTS.max_steps_reached)
     ok = result == RESULTS.successful
     result = RESULTS.where(ok & ~(finite & small), RESULTS.residual_too_large, result)
-    result = RESULTS.where(valid, result, RESULTS.invalid_actuation)
+    result = RESULTS.where(actuation_ok, result, RESULTS.invalid_actuation)
+    result = RESULTS.where(parameters_ok, result, RESULTS.invalid_parameters)
     converged = result == RESULTS.successful
-    nan_unless = lambda x: jnp.where(converged, x, jnp.nan)  # noqa: E731
-
+    nan_unless = lambda v: jnp.where(converged, v, jnp.nan)  # noqa: E731
+    valid = actuation_ok & parameters_ok
     solution = Solution(
         s=jnp.where(valid, s, jnp.nan),
-        position=nan_unless(stack(y0.position, ys.position)),
-        rotation=nan_unless(stack(y0.rotation, ys.rotation)),
-        twist=nan_unless(stack(y0.twist, ys.twist)),
-        torque=nan_unless(stack(y0.torque, ys.torque)),
+        position=nan_unless(stack(jnp.zeros(3, dtype), ys.position)),
+        rotation=nan_unless(stack(rotation_z(psi0[0]), rotation_saved)),
+        twist=nan_unless(stack(psi0, twist)),
+        torque=nan_unless(stack(GJ * zeta, torque)),
+        moment=nan_unless(stack(base_moment, moment)),
         present=s[:, None] <= tips[None, :],
         base_torque=nan_unless(GJ * zeta),
         base_twist_rate=nan_unless(zeta),
-        energy=nan_unless(y1.energy + transmission),
+        base_force=nan_unless(base_force),
+        base_moment=nan_unless(base_moment),
+        energy=nan_unless(energy),
+        work=nan_unless(work),
         residual=jnp.where(valid, residual, jnp.nan),
         converged=converged,
         result=result,
-        num_steps=search_steps + root.stats["num_steps"],
+        num_steps=found["count"],
         stable=converged & (margin > 0),
         stability_margin=nan_unless(margin),
+        multistable=converged & found["multistable"],
     )
-    return solution, taken
+    return solution, found["start"]
 
 
 @eqx.filter_jit
@@ -227,11 +257,32 @@ def check_actuation(caller: str, robot, rotation, translation):
     return rotation, translation
 
 
+def check_guess(caller: str, robot, guess, loaded: bool):
+    n = robot.num_tubes
+    if guess is None or isinstance(guess, Solution):
+        return
+    shapes = [(n,), (n + 2,)] if loaded else [(n,)]
+    if jnp.shape(guess) not in shapes:
+        expected = " or ".join(str(s) for s in shapes)
+        raise ValueError(
+            f"{caller}: `initial_guess` must be a Solution or have shape {expected}; got "
+            f"shape {jnp.shape(guess)}."
+        )
+
+
+def check_branch(caller: str, branch: str):
+    if branch not in ("stable", "nearest"):
+        raise ValueError(f"{caller}: `branch` must be 'stable' or 'nearest'; got {branch!r}.")
+
+
 def solve(
     robot: Robot,
     rotation: ArrayLike,
     translation: ArrayLike | None = None,
     *,
+    tip_force: ArrayLike | None = None,
+    tip_moment: ArrayLike | None = None,
+    gravity: ArrayLike | None = None,
     initial_guess: Solution | ArrayLike | None = None,
     integrator: AbstractIntegrator = FixedSteps(),
     rtol: float | None = None,
@@ -240,7 +291,7 @@ def solve(
     throw: bool = True,
     branch: str = "stable",
 ) -> Solution:
-    r"""Solve for the equilibrium conformation of `robot` at one actuation.
+    r"""Solve for the equilibrium conformation of `robot` at one actuation (and load).
 
     **Arguments:**
 
@@ -248,50 +299,50 @@ def solve(
     - `rotation`: `(n,)` base rotations $\alpha_i$, rad, innermost first.
     - `translation`: `(n,)` translations $\beta_i \le 0$, m: tube $i$'s base lies
       $-\beta_i$ behind the constraint point. Default: all zero.
-    - `initial_guess`: a previous [`Solution`][] or `(n,)` base twist rates
-      $u_{iz}(0) - \tau_i(0)$ to start Newton from. Default: the torsionally rigid
-      first-order guess.
+    - `tip_force`, `tip_moment`: `(3,)` world-frame force (N) and moment (N m) on the
+      innermost tube's tip. `gravity`: `(3,)` world-frame acceleration, m/s^2 (every tube
+      needs a `density`). Default: none (the unloaded model, which is cheaper; a zero load
+      gives the same equilibrium to round-off).
+    - `initial_guess`: a previous [`Solution`][] (or its shooting unknowns) to start
+      Newton from. Default: none (from scratch).
     - `integrator`: [`FixedSteps`][] (default) or [`Adaptive`][].
-    - `rtol`, `atol`: Newton tolerances on the base twist rates (1/m); default 1e-10 in
-      float64 and 1e-4 in float32.
-    - `max_steps`: Newton iteration cap.
+    - `rtol`, `atol`: Newton tolerances on the unknowns (1/m); default 1e-10 in float64 and
+      1e-4 in float32.
+    - `max_steps`: Newton iteration cap per start.
     - `throw`: raise [`ConvergenceError`][] if no equilibrium is found (and `ValueError`
       for an invalid actuation given outside `jit`). Use `throw=False` under `vmap` and
       read `converged` and `result` per element.
     - `branch`: which equilibrium to return when there are several (past the snapping
-      threshold). `"stable"` (default): Newton from `initial_guess`; if that fails or
-      the equilibrium is unstable (`Solution.stable`), Newton again from the rigid guesses
-      at base rotations with one outer tube shifted by $\pm\pi/2, \pm\pi/4, \pm3\pi/4$,
-      in that order, keeping the first stable equilibrium found. `"nearest"`: only the
-      Newton solve from `initial_guess` (what continuation along a path wants, and the
-      cheapest under `vmap`, where the retries of one element make the whole batch wait).
+      threshold).
+        - `"stable"` (default): from scratch, the **stable equilibrium of lowest potential
+          energy** among those reached from the starts (the rigid guesses at the minima of a
+          lumped torsion model, see `_guess`; a single start where that model has a single
+          minimum); `multistable` says whether another stable one was seen. With an
+          `initial_guess`, the equilibrium Newton reaches from it if that is stable
+          (continuation along a path), else the from-scratch choice. If no start reaches a
+          stable equilibrium, further starts (one outer tube turned by $\pm\pi/2$,
+          $\pm\pi/4$, $\pm3\pi/4$) are tried until one does.
+        - `"nearest"`: only Newton from `initial_guess` (or from the first start).
       An unstable result is reported by `stable == False` and, outside `jit`, an
       [`UnstableEquilibriumWarning`][]. [`equilibria`][] finds them all.
 
     **Returns:** a [`Solution`][].
 
-    Works under `jax.jit`, `jax.vmap` (over the actuation and over robots of the same
+    Works under `jax.jit`, `jax.vmap` (over the actuation, the loads and robots of the same
     structure) and `jax.grad`/`jax.jacfwd`/`jax.jacrev` (derivatives of the root by
-    implicit differentiation).
+    implicit differentiation). Out-of-range tube parameters inside `jit` give
+    `RESULTS.invalid_parameters` and NaN outputs.
     """
     rotation, translation = check_actuation("solve", robot, rotation, translation)
-    n = robot.num_tubes
-    if isinstance(initial_guess, Solution):
-        initial_guess = initial_guess.base_twist_rate
-    if initial_guess is not None and jnp.shape(initial_guess) != (n,):
-        raise ValueError(
-            f"solve: `initial_guess` must be a Solution or have shape ({n},); got shape "
-            f"{jnp.shape(initial_guess)}."
-        )
-    if branch not in ("stable", "nearest"):
-        raise ValueError(f"solve: `branch` must be 'stable' or 'nearest'; got {branch!r}.")
-    if isinstance(integrator, FixedSteps):
-        integrator = integrator.for_robot(robot)
     dtype = jnp.result_type(float)
-    rtol = _default_tolerance(dtype) if rtol is None else float(rtol)
-    atol = _default_tolerance(dtype) if atol is None else float(atol)
+    loads = make_loads("solve", robot, tip_force, tip_moment, gravity, dtype)
+    check_guess("solve", robot, initial_guess, loads is not None)
+    check_branch("solve", branch)
+    guess = unknowns_from_guess(robot, initial_guess, loads is not None, dtype)
+    rtol = default_tolerance(dtype) if rtol is None else float(rtol)
+    atol = default_tolerance(dtype) if atol is None else float(atol)
     solution = _solve(
-        robot, rotation, translation, initial_guess, integrator, rtol, atol, int(max_steps), branch
+        robot, rotation, translation, loads, guess, integrator, rtol, atol, int(max_steps), branch
     )
     if throw:
         result = _concrete(solution.result._value)

@@ -41,53 +41,28 @@ everywhere (a minimum of smooth functions), so a design optimiser can push it aw
 zero. For two fully overlapping tubes at the planar solution with relative rotation $\pi$
 it equals $\cos(\sqrt\lambda L) - \sqrt\lambda L_t\sin(\sqrt\lambda L)$ in the notation of
 [`two_tube_stability_parameter`][].
+
+**With loads** the unknowns $x$ gain the bending moment at the base, and the test reads the
+tip conditions $c$ of `_shooting` along $s$: $\mu(\ell) = \det\partial c(y(\ell))/
+\partial x$, the Jacobian of the conditions the robot would have to satisfy if it ended at
+$\ell$ with the same tip moment, with respect to the base unknowns (Ha, Park & Dupont,
+"Elastic stability of concentric tube robots subject to external loads", TBME 2016). It is
+1 at $\ell = 0$ and equals the Newton Jacobian's determinant at $\ell = \ell_1$, so it
+vanishes where loaded equilibria fold. At zero load it reduces exactly to the unloaded
+$\mu$: the load-free moment is a constant world vector, so in coordinates that split the
+unknowns into torsions with zero net torque and the three components of $m(0)$ the
+Jacobian is block-triangular with a rotation (determinant 1) in the moment block.
+
+**Where it is computed.** The Jacobi fields are the tangents of the variational
+equations that Newton's method integrates anyway (`_shooting.shoot`): the margin is folded
+over the saved points of that pass, so it costs nothing extra during a search and one
+pass with tangents at the root.
 """
 
-import jax
 import jax.numpy as jnp
 
-from ._custom_types import Array, Float, Scalar
-from ._integrator import AbstractIntegrator, integrate
+from ._custom_types import Scalar
 from ._robot import Robot
-from ._vector_field import SectionData, ShootingState, shooting_field
-
-
-def focal_determinant(
-    robot: Robot,
-    rotation,
-    translation,
-    zeta,
-    integrator: AbstractIntegrator,
-    secs: SectionData,
-) -> Float[Array, " points"]:
-    r"""$\mu(\ell) = \det \partial r(\ell)/\partial\zeta$ at $\ell = 0$ and every saved point."""
-    # Imported here: `_shooting` imports this module's users, not the other way round.
-    from ._shooting import base_twist
-
-    GJ = robot.torsional_stiffness
-
-    def moments(z):
-        psi0 = base_twist(robot, rotation, translation, z)
-        y0 = ShootingState(cos=jnp.cos(psi0), sin=jnp.sin(psi0), torque=GJ * z)
-        _, ys = integrate(
-            integrator,
-            shooting_field,
-            y0,
-            secs,
-            lambda section: (robot, translation, section),
-            save=True,
-        )
-        return ys.torque / GJ[None, :]
-
-    # Forward mode: n tangents through one integration, the Jacobi fields themselves.
-    jac = jax.jacfwd(moments)(zeta)  # (points, n, n)
-    det = jnp.linalg.det(jac)
-    return jnp.concatenate([jnp.ones((1,), det.dtype), det])
-
-
-def stability_margin(det: Float[Array, " points"]) -> Scalar:
-    """The smallest focal determinant along the backbone (1 at a straight robot)."""
-    return jnp.min(det)
 
 
 def two_tube_stability_parameter(robot: Robot) -> Scalar:

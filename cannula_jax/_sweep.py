@@ -5,9 +5,11 @@ is on for as long as that branch exists and is stable (quasi-static motion). At 
 of the branch (the stability margin reaching zero, see `_stability`) the equilibrium
 disappears and the robot *snaps* to another, stable one. [`sweep`][] reproduces this
 with natural continuation: each point is solved by Newton warm-started from the previous
-point's base twist rates; if that fails or lands on an unstable equilibrium, the followed
-branch has folded, and the robot's new state is the first stable equilibrium found by the
-retries of `solve(..., branch="stable")`.
+point's unknowns; if that fails or lands on an unstable equilibrium, the followed branch
+has folded, and the robot's new state is the stable equilibrium that
+`solve(..., branch="stable")` chooses from scratch (the lowest potential energy among its
+starts). The path may move the actuation, the tip wrench, gravity, or several at once:
+loading a robot gradually and reporting where it snaps is a sweep over `tip_force`.
 """
 
 import equinox as eqx
@@ -17,10 +19,10 @@ import numpy as np
 
 from ._custom_types import Array, Bool, Float, Int
 from ._integrator import AbstractIntegrator, FixedSteps
+from ._loads import Loads, make_loads
 from ._robot import Robot
-from ._shooting import rigid_guess, stacked_sections
 from ._solution import Solution
-from ._solve import _default_tolerance, _solve_core, check_actuation
+from ._solve import _solve_core, check_actuation, default_tolerance
 
 
 class Sweep(eqx.Module):
@@ -64,30 +66,32 @@ class Sweep(eqx.Module):
 
 
 @eqx.filter_jit
-def _sweep(robot, rotations, translations, integrator, rtol, atol, max_steps, jump):
+def _sweep(robot, rotations, translations, loads, integrator, rtol, atol, max_steps, jump):
     dtype = jnp.result_type(float)
     rotations = jnp.asarray(rotations, dtype)
     translations = jnp.asarray(translations, dtype)
+    n = robot.num_tubes
+    width = n + (2 if loads is not None else 0)
 
-    def step(carry, actuation):
-        zeta, twist = carry
-        rotation, translation = actuation
-        # The first point, and any point after a failed one (NaN twist rates), start from
-        # the rigid guess.
-        secs = stacked_sections(robot, translation)
-        fallback = rigid_guess(robot, rotation, translation, integrator, secs)
-        guess = jnp.where(jnp.all(jnp.isfinite(zeta)), zeta, fallback)
+    def step(carry, point):
+        x, twist = carry
+        rotation, translation, load = point
+        # The first point, and any point after a failed one (NaN unknowns), start from
+        # scratch: Newton from NaN stops at once and the branch choice takes over.
         solution, taken = _solve_core(
-            robot, rotation, translation, guess, integrator, rtol, atol, max_steps, "stable"
+            robot, rotation, translation, load, x, integrator, rtol, atol, max_steps, "stable"
         )
         new_twist = solution.twist[-1]
         jumped = jnp.max(jnp.abs(new_twist - twist)) > jump
         snapped = solution.converged & ((taken > 0) | jumped) & jnp.all(jnp.isfinite(twist))
-        return (solution.base_twist_rate, new_twist), (solution, snapped, taken)
+        x_new = solution.base_twist_rate
+        if load is not None:
+            scale = sum(t.bending_stiffness for t in robot.tubes)
+            x_new = jnp.concatenate([x_new, solution.base_moment[:2] / scale])
+        return (x_new, new_twist), (solution, snapped, taken)
 
-    n = robot.num_tubes
-    start = (jnp.full((n,), jnp.nan, dtype), jnp.full((n,), jnp.nan, dtype))
-    _, (solutions, snapped, taken) = jax.lax.scan(step, start, (rotations, translations))
+    start = (jnp.full((width,), jnp.nan, dtype), jnp.full((n,), jnp.nan, dtype))
+    _, (solutions, snapped, taken) = jax.lax.scan(step, start, (rotations, translations, loads))
     # The warm start's own margin: equal to the returned one when no retry was needed.
     continued = jnp.where(taken == 0, solutions.stability_margin, jnp.nan)
     return solutions, snapped, continued
@@ -98,6 +102,9 @@ def sweep(
     rotations: Float[Array, "points tubes"],
     translations: Float[Array, "points tubes"] | None = None,
     *,
+    tip_force=None,
+    tip_moment=None,
+    gravity=None,
     integrator: AbstractIntegrator = FixedSteps(),
     rtol: float | None = None,
     atol: float | None = None,
@@ -112,6 +119,9 @@ def sweep(
     - `rotations`: `(k, n)` base rotations along the path, rad; consecutive points should
       be close (a degree or two) for the continuation to follow a branch.
     - `translations`: `(k, n)` translations, m (default zero), or `(n,)` held fixed.
+    - `tip_force`, `tip_moment`, `gravity`: world-frame loads as in [`solve`][], each
+      `(3,)` held fixed or `(k, 3)` along the path (to load a robot gradually and see
+      where it snaps, sweep `tip_force` with the actuation held fixed).
     - `integrator`, `rtol`, `atol`, `max_steps`: as for [`solve`][].
     - `jump`: a change of more than this in any tube's tip angle between consecutive
       points (rad) counts as a snap even if Newton converged from the warm start.
@@ -139,13 +149,31 @@ def sweep(
     rows = np.asarray(rotations), np.asarray(translations)
     for j in range(k):
         check_actuation(f"sweep (point {j})", robot, rows[0][j], rows[1][j])
-    if isinstance(integrator, FixedSteps):
-        integrator = integrator.for_robot(robot)
     dtype = jnp.result_type(float)
-    rtol = _default_tolerance(dtype) if rtol is None else float(rtol)
-    atol = _default_tolerance(dtype) if atol is None else float(atol)
+    given = {}
+    for name, value in (("tip_force", tip_force), ("tip_moment", tip_moment), ("gravity", gravity)):
+        if value is None:
+            given[name] = None
+            continue
+        value = jnp.asarray(value, dtype)
+        if value.shape == (3,):
+            value = jnp.broadcast_to(value, (k, 3))
+        if value.shape != (k, 3):
+            raise ValueError(
+                f"sweep: `{name}` must have shape (3,) (held fixed) or ({k}, 3) (one row per "
+                f"point); got {value.shape}."
+            )
+        given[name] = value
+    first = {name: None if v is None else v[0] for name, v in given.items()}
+    loads = make_loads("sweep", robot, **first, dtype=dtype)
+    if loads is not None:
+        loads = Loads(
+            **{name: jnp.zeros((k, 3), dtype) if v is None else v for name, v in given.items()}
+        )
+    rtol = default_tolerance(dtype) if rtol is None else float(rtol)
+    atol = default_tolerance(dtype) if atol is None else float(atol)
     solutions, snapped, continued = _sweep(
-        robot, rotations, translations, integrator, rtol, atol, int(max_steps), float(jump)
+        robot, rotations, translations, loads, integrator, rtol, atol, int(max_steps), float(jump)
     )
     return Sweep(
         rotation=rotations,

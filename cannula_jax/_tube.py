@@ -6,7 +6,8 @@ $$I = \frac{\pi}{64}\left(D_o^4 - D_i^4\right), \qquad J = 2I, \qquad
 G = \frac{E}{2(1+\nu)},$$
 
 so the bending stiffness is $EI$ and the torsional stiffness $GJ$ (paper, Sec. II:
-$k_{i1} = k_{i2} = E_i I_i$, $k_{i3} = G_i J_i$).
+$k_{i1} = k_{i2} = E_i I_i$, $k_{i3} = G_i J_i$). With a density $\rho$ the tube weighs
+$\rho A g$ per metre, $A = \frac{\pi}{4}(D_o^2 - D_i^2)$.
 """
 
 import equinox as eqx
@@ -38,9 +39,12 @@ class Tube(eqx.Module):
     - `length`: total length from base to tip, m.
     - `precurvature`: an [`AbstractPrecurvature`][] in the tube's own arc length from its
       base (default: [`Straight`][]).
+    - `density`: $\rho$, kg/m^3, or `None` (default) if unknown; needed for gravity.
 
     Every number is an array leaf, so `jax.grad` and `jax.vmap` see through a `Tube`.
-    Invalid values raise `ValueError` naming the field when the tube is built.
+    Invalid values raise `ValueError` naming the field when the tube is built from
+    concrete numbers; inside `jit` (an optimiser's step) they flag the result instead
+    (`RESULTS.invalid_parameters`, see [`solve`][]).
     """
 
     outer_diameter: Scalar
@@ -50,6 +54,7 @@ class Tube(eqx.Module):
     shear_modulus_: Scalar | None
     length: Scalar
     precurvature: AbstractPrecurvature
+    density: Scalar | None
 
     def __init__(
         self,
@@ -61,6 +66,7 @@ class Tube(eqx.Module):
         *,
         poisson_ratio: ArrayLike | None = None,
         shear_modulus: ArrayLike | None = None,
+        density: ArrayLike | None = None,
     ):
         if (poisson_ratio is None) == (shear_modulus is None):
             raise ValueError(
@@ -85,67 +91,117 @@ class Tube(eqx.Module):
         )
         self.length = _field(length, "length")
         self.precurvature = precurvature
-        self._validate()
+        self.density = None if density is None else _field(density, "density")
+        for ok, message in self.constraints():
+            concrete = _concrete(ok)
+            if concrete is not None and not bool(concrete):
+                raise ValueError(f"Tube: {message()}")
 
-    def _validate(self) -> None:
-        values = {
-            "outer_diameter": self.outer_diameter,
-            "inner_diameter": self.inner_diameter,
-            "youngs_modulus": self.youngs_modulus,
-            "length": self.length,
-            "poisson_ratio": self.poisson_ratio,
-            "shear_modulus": self.shear_modulus_,
-        }
-        concrete = {k: _concrete(v) for k, v in values.items() if v is not None}
-        if any(v is None for v in concrete.values()):
-            return  # built under a trace: the values are checked where they are concrete
-        for name, value in concrete.items():
-            if not np.isfinite(value):
-                raise ValueError(f"Tube: `{name}` must be finite; got {float(value)}.")
-        for name in ("outer_diameter", "youngs_modulus", "length", "shear_modulus"):
-            if name in concrete and concrete[name] <= 0:
-                raise ValueError(
-                    f"Tube: `{name}` must be positive (SI units); got {float(concrete[name])}."
+    def constraints(self) -> list:
+        """`(ok, message)` pairs for every constraint on the tube's numbers: `ok` a JAX
+        boolean (concrete or traced), `message()` the text naming the field."""
+        checks = []
+
+        def value(x):
+            v = _concrete(x)
+            return "a traced value" if v is None else np.asarray(v).tolist()
+
+        fields = [
+            ("outer_diameter", self.outer_diameter),
+            ("inner_diameter", self.inner_diameter),
+            ("youngs_modulus", self.youngs_modulus),
+            ("length", self.length),
+            ("poisson_ratio", self.poisson_ratio),
+            ("shear_modulus", self.shear_modulus_),
+            ("density", self.density),
+        ]
+        for name, x in fields:
+            if x is not None:
+                checks.append(
+                    (jnp.isfinite(x), lambda n=name, x=x: f"`{n}` must be finite; got {value(x)}.")
                 )
-        if concrete["inner_diameter"] < 0:
-            raise ValueError(
-                "Tube: `inner_diameter` must be >= 0 (0 for a solid wire); "
-                f"got {float(concrete['inner_diameter'])}."
+        for name, x in fields:
+            if name in ("outer_diameter", "youngs_modulus", "length", "shear_modulus", "density"):
+                if x is not None:
+                    checks.append(
+                        (
+                            x > 0,
+                            lambda n=name, x=x: (
+                                f"`{n}` must be positive (SI units); got {value(x)}."
+                            ),
+                        )
+                    )
+        d_in, d_out = self.inner_diameter, self.outer_diameter
+        checks.append(
+            (
+                d_in >= 0,
+                lambda: f"`inner_diameter` must be >= 0 (0 for a solid wire); got {value(d_in)}.",
             )
-        if concrete["inner_diameter"] >= concrete["outer_diameter"]:
-            raise ValueError(
-                "Tube: `inner_diameter` must be smaller than `outer_diameter`; got "
-                f"ID {float(concrete['inner_diameter'])} m >= OD "
-                f"{float(concrete['outer_diameter'])} m."
+        )
+        checks.append(
+            (
+                d_in < d_out,
+                lambda: (
+                    "`inner_diameter` must be smaller than `outer_diameter`; got "
+                    f"ID {value(d_in)} m >= OD {value(d_out)} m."
+                ),
             )
-        if "poisson_ratio" in concrete and not (-1.0 < concrete["poisson_ratio"] <= 0.5):
-            raise ValueError(
-                "Tube: `poisson_ratio` must lie in (-1, 0.5]; got "
-                f"{float(concrete['poisson_ratio'])}."
-            )
-        breakpoints = _concrete(self.precurvature.breakpoints())
-        if breakpoints is not None and breakpoints.size:
-            if not np.all(np.isfinite(breakpoints)):
-                raise ValueError("Tube: the precurvature's section starts must be finite.")
-            if np.any(breakpoints < 0):
-                raise ValueError(
-                    "Tube: the precurvature's `start` must be >= 0 (arc length from the "
-                    f"tube's base); got {breakpoints.tolist()}."
+        )
+        if self.poisson_ratio is not None:
+            nu = self.poisson_ratio
+            checks.append(
+                (
+                    (nu > -1.0) & (nu <= 0.5),
+                    lambda: f"`poisson_ratio` must lie in (-1, 0.5]; got {value(nu)}.",
                 )
-            if np.any(breakpoints > concrete["length"]):
-                raise ValueError(
-                    "Tube: the precurvature's curved part starts beyond the tube's end: "
-                    f"start {breakpoints.max()} m > length {float(concrete['length'])} m."
+            )
+        breakpoints = self.precurvature.breakpoints()
+        if breakpoints.shape[0]:
+            checks.append(
+                (
+                    jnp.all(jnp.isfinite(breakpoints)),
+                    lambda: "the precurvature's section starts must be finite.",
                 )
+            )
+            checks.append(
+                (
+                    jnp.all(breakpoints >= 0),
+                    lambda: (
+                        "the precurvature's `start` must be >= 0 (arc length from the tube's "
+                        f"base); got {value(breakpoints)}."
+                    ),
+                )
+            )
+            checks.append(
+                (
+                    jnp.all(breakpoints <= self.length),
+                    lambda: (
+                        "the precurvature's curved part starts beyond the tube's end: start "
+                        f"{value(breakpoints)} m > length {value(self.length)} m."
+                    ),
+                )
+            )
         for leaf_name in ("curvatures", "torsions"):
             leaf = getattr(self.precurvature, leaf_name, None)
-            leaf = None if leaf is None else _concrete(leaf)
-            if leaf is not None and not np.all(np.isfinite(leaf)):
-                raise ValueError(f"Tube: the precurvature's `{leaf_name}` must be finite.")
+            if leaf is not None and leaf.shape[0]:
+                checks.append(
+                    (
+                        jnp.all(jnp.isfinite(leaf)),
+                        lambda n=leaf_name: f"the precurvature's `{n}` must be finite.",
+                    )
+                )
+        return checks
+
+    def is_valid(self):
+        """All of `constraints()` as one JAX boolean (traced inside `jit`)."""
+        ok = jnp.asarray(True)
+        for check, _ in self.constraints():
+            ok = ok & check
+        return ok
 
     @property
     def shear_modulus(self) -> Scalar:
-        """$G$, Pa (from $E$ and $\\nu$ when the tube was given a Poisson ratio)."""
+        """$G$, Pa (from $E$ and $\nu$ when the tube was given a Poisson ratio)."""
         if self.shear_modulus_ is not None:
             return self.shear_modulus_
         return self.youngs_modulus / (2.0 * (1.0 + self.poisson_ratio))
@@ -159,6 +215,18 @@ class Tube(eqx.Module):
     def polar_moment(self) -> Scalar:
         """$J = 2I$, m^4."""
         return 2.0 * self.second_moment
+
+    @property
+    def area(self) -> Scalar:
+        r"""Cross-section $A = \pi (D_o^2 - D_i^2) / 4$, m^2."""
+        return jnp.pi / 4.0 * (self.outer_diameter**2 - self.inner_diameter**2)
+
+    @property
+    def line_mass(self) -> Scalar:
+        r"""$\rho A$, kg/m (0 if the density is unknown; gravity then refuses the robot)."""
+        if self.density is None:
+            return jnp.zeros_like(self.outer_diameter)
+        return self.density * self.area
 
     @property
     def bending_stiffness(self) -> Scalar:

@@ -1,33 +1,53 @@
-r"""The equilibrium ODE of Rucker & Webster (2009), in absolute twist angles.
+r"""The equilibrium ODE: Rucker & Webster (2009), with the external loads of Rucker, Jones &
+Webster (2010). Every equation of the model is written here, once, and serves every path:
+the single solve, `vmap`, the batched lane engine, the stability test and the guesses.
 
-Let tube $i$ have material frame $R_i = R\,R_z(\psi_i - \psi_1)$, with $R = R_1$ the
-backbone frame (the innermost tube's material frame). Minimising the bending energy
-pointwise over the common bending curvature (the paper's completion of the square,
-Eq. (3), $\omega = \alpha$) gives, in the frame that has turned by $-\psi_i$ about $e_3$
-from tube $i$'s,
+**Frames.** Tube $i$'s material frame is $R_i = F\,R_z(\psi_i)$, where $\psi_i$ is its
+absolute twist angle and $F(s)$ is the common *rotation-minimising* frame: $F(0) = I$ and
+$F' = F\,\widehat{\Omega}$ with $\Omega = (M_x, M_y, 0)$ (no turn about the tangent). The
+backbone frame of a [`Solution`][] is the innermost tube's, $R = F R_z(\psi_1)$; the
+tangent is $F e_3 = R e_3$ and $p' = F e_3$.
 
-$$\begin{bmatrix} M_x \\ M_y \end{bmatrix} = \frac{1}{\sum_j E_jI_j}\sum_j E_jI_j\,\kappa_j
-\begin{bmatrix}\cos\psi_j \\ \sin\psi_j\end{bmatrix},\qquad
-\begin{bmatrix} u_{ix} \\ u_{iy}\end{bmatrix} = R_z(-\psi_i)
-\begin{bmatrix} M_x \\ M_y\end{bmatrix},$$
+**Bending.** In $F$'s axes tube $i$ bends with curvature $\Omega_{xy} = (M_x, M_y)$, i.e.
+$(u_{ix}, u_{iy}) = R_z(-\psi_i)\,(M_x, M_y)$ in its own frame. The total bending moment
+$\sum_i E_iI_i(\Omega_{xy} - \kappa_i(\cos\psi_i, \sin\psi_i))$ must equal the bending
+part $\mu = (\mu_x, \mu_y)$ of the internal moment (in $F$'s axes), so
 
-the sums running over the tubes present at $s$. The torsional moment of tube $i$,
-$m_i = G_iJ_i(u_{iz} - \tau_i)$, and its twist angle $\psi_i$ ($\psi_i' = u_{iz}$) then obey
-the Euler--Lagrange equations of the reduced energy (the paper's Eq. (4)--(6), written
-for all $n$ tubes rather than $n-1$ relative angles):
+$$\begin{bmatrix} M_x \\ M_y \end{bmatrix} = \frac{1}{W}\Big(\mu + \sum_j w_j
+\begin{bmatrix}\cos\psi_j \\ \sin\psi_j\end{bmatrix}\Big),\qquad w_j = E_jI_j\kappa_j,
+\quad W = \sum_j E_jI_j,$$
 
-$$\psi_i' = \tau_i + \frac{m_i}{G_iJ_i}, \qquad m_i' = -E_iI_i\,\kappa_i\,u_{iy}.$$
+the sums running over the tubes present at $s$. Without loads $\mu \equiv 0$ and this is
+the paper's completion of the square (Eq. (3), $\omega = \alpha$).
 
-For circular tubes, eliminating $m_i$ and taking differences $\theta_i = \psi_i - \psi_n$
-gives back the paper's Eq. (5) exactly, $\ddot\theta = T^{-1} f(\theta)$; with
-torsion the $\dot\tau$ forcing appears through $\psi_i' = \tau_i + m_i/(G_iJ_i)$ without
-differentiating $\tau$. Summing $m_i'$ over the tubes gives
-$\sum_i E_iI_i\kappa_i u_{iy} = 0$, so the total torsional moment is conserved.
+**Torsion.** The tubes touch without friction, so contact carries no axial moment and each
+tube's torsional moment $m_i = G_iJ_i(u_{iz} - \tau_i)$ obeys (the paper's Eqs. (4)--(6),
+written for all $n$ tubes)
 
-The backbone follows $R' = R\,\widehat{u_1}$, $p' = R e_3$, with
-$u_1 = (u_{1x}, u_{1y}, \psi_1')$, and the elastic energy density is
-$\sum_i \tfrac12 E_iI_i\left[(u_{ix}-\kappa_i)^2 + u_{iy}^2\right] + \tfrac12 m_i^2/(G_iJ_i)$.
+$$\psi_i' = \tau_i + \frac{m_i}{G_iJ_i}, \qquad m_i' = -w_i\,u_{iy}.$$
+
 A tube that has ended is absent: its stiffness drops out and its $\psi_i, m_i$ freeze.
+
+**Loads** (world frame). A tip force $f$ and moment $l$ on the innermost tip
+$\ell_1$ and a line load $q_i = \rho_iA_i\,g$ on every tube where it lies at $s \ge 0$ give
+the internal force in closed form, $n(s) = f + \sum_i q_i(\ell_i - s)_+$ (see `_loads`),
+and the internal moment $m$ obeys $m' = -p' \times n$. In $F$'s axes, with
+$m_F = F^\top m = (\mu_x, \mu_y, \sum_i m_i)$ and $n_F = F^\top n$:
+
+$$\mu_x' = -M_y\,\textstyle\sum_i m_i + n_{F,y}, \qquad
+\mu_y' = M_x\,\textstyle\sum_i m_i - n_{F,x}$$
+
+(the axial component of $m' = -p'\times n$ is $\sum_i m_i'$ by the torsion equations, so it
+is not integrated twice). Zero load keeps $\mu \equiv 0$ exactly.
+
+**Energy.** The elastic energy density is
+$\sum_i \tfrac12 E_iI_i\big[(u_{ix}-\kappa_i)^2 + u_{iy}^2\big] + \tfrac12 m_i^2/(G_iJ_i)$;
+the work of the forces accumulates as $\int n\cdot p'\,ds = f\cdot p(\ell_1) +
+\sum_i\int_0^{\ell_i} q_i\cdot p\,ds$ (integration by parts).
+
+**Layout.** Per-tube quantities are `(n,)` arrays (under `vmap` over the lanes of the batched
+engine, `(lanes, n)`). The field integrates $\cos\psi_i$ and $\sin\psi_i$ directly, so it has
+no transcendental functions.
 """
 
 import equinox as eqx
@@ -35,130 +55,151 @@ import jax
 import jax.numpy as jnp
 
 from ._custom_types import Array, Float, Scalar, TubeVector
-from ._robot import Robot
+from ._loads import Loads, internal_force
+from ._robot import Robot, tip_arc_lengths
 
 
-class ShootingState(eqx.Module):
-    r"""The part of the state that the boundary value problem needs.
+class SectionData(eqx.Module):
+    """What is fixed on one section of the backbone: its ends, which tubes are present
+    (1.0 or 0.0), and each tube's precurvature at the section's middle (used by
+    piecewise-constant shapes)."""
 
-    Each tube's twist enters the field only through $\cos\psi_i$ and $\sin\psi_i$, so
-    these are integrated directly ($(\cos\psi)' = -\sin\psi\,\psi'$, ...): the field then
-    has no transcendental functions, which makes it several times cheaper.
+    lower: Scalar
+    upper: Scalar
+    present: TubeVector
+    kappa: TubeVector
+    tau: TubeVector
+
+
+class State(eqx.Module):
+    r"""The state along the backbone. Optional parts are `None` when not integrated.
+
+    - `cos`, `sin`: $\cos\psi_i$, $\sin\psi_i$ per tube. `torque`: $m_i$, N m.
+    - `moment`: $(\mu_x, \mu_y)$, the bending part of the internal moment in $F$'s axes,
+      N m (loaded problems only).
+    - `frame`: $F$, `(3, 3)` (loaded problems and backbones).
+    - `position`: $p$, m. `twist`: $\psi_i$, rad. `energy`: elastic energy so far, J.
+      `work`: $\int n\cdot p'\,ds$ so far, J (loaded problems with energy).
     """
 
     cos: TubeVector
     sin: TubeVector
-    torque: TubeVector  # m_i = GJ_i (u_iz - tau_i), N m
-
-
-class FullState(eqx.Module):
-    """The shooting state plus the twist angles, the backbone pose and the energy."""
-
-    twist: TubeVector  # psi_i, rad
-    cos: TubeVector
-    sin: TubeVector
     torque: TubeVector
-    position: Float[Array, " 3"]
-    rotation: Float[Array, "3 3"]
-    energy: Scalar
+    moment: Float[Array, " 2"] | None = None
+    frame: Float[Array, "3 3"] | None = None
+    position: Float[Array, " 3"] | None = None
+    twist: TubeVector | None = None
+    energy: Scalar | None = None
+    work: Scalar | None = None
 
 
-class SectionData(eqx.Module):
-    """What is fixed on one section: its ends, which tubes are present, precurvatures."""
+class Field(eqx.Module):
+    """The right-hand side $dy/ds$ for one robot at one translation (and load)."""
 
-    lower: Scalar
-    upper: Scalar
-    present: Float[Array, " tubes"]
-    kappa: TubeVector  # precurvature at the section's middle (used by constant pieces)
-    tau: TubeVector
+    robot: Robot
+    translation: TubeVector
+    loads: Loads | None
+    EI: TubeVector
+    GJ: TubeVector
+    line_mass: TubeVector  # rho_i A_i, kg/m (0 where no density is known)
+    tips: TubeVector  # arc length of each tube's tip, m
 
+    def __init__(self, robot: Robot, translation, loads: Loads | None = None):
+        self.robot = robot
+        self.translation = translation
+        self.loads = loads
+        self.EI = robot.bending_stiffness
+        self.GJ = robot.torsional_stiffness
+        self.line_mass = jnp.stack([t.line_mass for t in robot.tubes])
+        self.tips = tip_arc_lengths(robot, translation)
 
-def section_data(robot: Robot, translation, lower, upper, present) -> SectionData:
-    middle = 0.5 * (lower + upper)
-    kappas, taus = [], []
-    for i, tube in enumerate(robot.tubes):
-        k, t = tube.precurvature(middle - translation[i])
-        kappas.append(k)
-        taus.append(t)
-    return SectionData(
-        lower=lower,
-        upper=upper,
-        present=present.astype(lower.dtype),
-        kappa=jnp.stack(kappas).astype(lower.dtype),
-        tau=jnp.stack(taus).astype(lower.dtype),
-    )
+    @property
+    def n(self) -> int:
+        return self.robot.num_tubes
 
+    @property
+    def loaded(self) -> bool:
+        return self.loads is not None
 
-def precurvature_at(robot: Robot, translation, s, section: SectionData):
-    r"""$(\kappa_i, \tau_i)$ of every tube at backbone arc length `s` on `section`."""
-    if all(t.precurvature.is_piecewise_constant for t in robot.tubes):
-        return section.kappa, section.tau
-    kappas, taus = [], []
-    for i, tube in enumerate(robot.tubes):
-        if tube.precurvature.is_piecewise_constant:
-            kappas.append(section.kappa[i])
-            taus.append(section.tau[i])
-        else:
-            k, t = tube.precurvature.section_value(
-                s - translation[i], section.lower - translation[i], section.upper - translation[i]
+    def precurvature(self, s, section: SectionData):
+        r"""$(\kappa_i, \tau_i)$ of every tube at arc length `s` on `section`."""
+        if all(t.precurvature.is_piecewise_constant for t in self.robot.tubes):
+            return section.kappa, section.tau
+        kappas, taus = [], []
+        for i, tube in enumerate(self.robot.tubes):
+            if tube.precurvature.is_piecewise_constant:
+                kappas.append(section.kappa[i])
+                taus.append(section.tau[i])
+            else:
+                shift = self.translation[i]
+                k, t = tube.precurvature.section_value(
+                    s - shift, section.lower - shift, section.upper - shift
+                )
+                kappas.append(jnp.asarray(k, dtype=section.lower.dtype))
+                taus.append(jnp.asarray(t, dtype=section.lower.dtype))
+        return jnp.stack(kappas), jnp.stack(taus)
+
+    def weights(self, kappa, section: SectionData):
+        r"""$w_i = E_iI_i\kappa_i$ over the tubes present, and $W = \sum E_iI_i$ (never 0)."""
+        w = section.present * self.EI * kappa
+        total = jnp.sum(section.present * self.EI)
+        # A zero-length section past the innermost tip has no tube at all.
+        total = jnp.where(total > 0, total, jnp.ones_like(total))
+        return w, total
+
+    def force(self, s, present) -> Float[Array, " 3"]:
+        """The internal force $n(s)$, world frame, N (see `_loads.internal_force`)."""
+        return internal_force(self.loads, self.line_mass, self.tips, present, s)
+
+    def __call__(self, s, y: State, section: SectionData, rigid: bool = False) -> State:
+        r"""$dy/ds$. With `rigid=True` the tubes are torsionally rigid ($GJ \to \infty$),
+        which gives the first-order guesses of `_guess`."""
+        kappa, tau = self.precurvature(s, section)
+        present = section.present
+        w, total = self.weights(kappa, section)
+        # The exact solution keeps cos^2 + sin^2 = 1; a Runge-Kutta step does only to its
+        # order, and far from the root (huge twist rates) the amplitude can run away. The
+        # normalised pair changes nothing on the exact solution and keeps every Newton
+        # iterate finite.
+        norm = jax.lax.rsqrt(y.cos**2 + y.sin**2)
+        c, sn = y.cos * norm, y.sin * norm
+        mx, my = jnp.sum(w * c), jnp.sum(w * sn)
+        if y.moment is not None:
+            mx, my = mx + y.moment[0], my + y.moment[1]
+        Mx, My = mx / total, my / total
+        uy = -sn * Mx + c * My
+        rate = present * (tau if rigid else tau + y.torque / self.GJ)
+        out = dict(cos=-y.sin * rate, sin=y.cos * rate, torque=-w * uy)
+        F = y.frame
+        if y.moment is not None or y.work is not None:
+            force = self.force(s, present)
+        if y.moment is not None:
+            axial = jnp.sum(y.torque)
+            nF = F.T @ force
+            out["moment"] = jnp.stack([-My * axial + nF[1], Mx * axial - nF[0]])
+        if F is not None:
+            zero = jnp.zeros_like(Mx)
+            # F' = F hat(Mx, My, 0)
+            out["frame"] = F @ jnp.stack(
+                [
+                    jnp.stack([zero, zero, My]),
+                    jnp.stack([zero, zero, -Mx]),
+                    jnp.stack([-My, Mx, zero]),
+                ]
             )
-            kappas.append(jnp.asarray(k, dtype=section.kappa.dtype))
-            taus.append(jnp.asarray(t, dtype=section.tau.dtype))
-    return jnp.stack(kappas), jnp.stack(taus)
-
-
-def _bending(EI, kappa, present, cos, sin):
-    """Bending curvature of every tube in its own frame, $(u_{ix}, u_{iy})$."""
-    # The exact solution keeps cos^2 + sin^2 = 1; a Runge-Kutta step does only to its
-    # order, and far from the root (huge twist rates) the amplitude can run away. Using
-    # the normalised pair changes nothing on the exact solution and keeps every Newton
-    # iterate finite.
-    norm = jax.lax.rsqrt(cos**2 + sin**2)
-    cos, sin = cos * norm, sin * norm
-    weight = present * EI * kappa
-    total = jnp.sum(present * EI)
-    # A zero-length section past the innermost tip has no tube at all.
-    total = jnp.where(total > 0, total, jnp.ones_like(total))
-    mx = jnp.sum(weight * cos) / total
-    my = jnp.sum(weight * sin) / total
-    ux = cos * mx + sin * my
-    uy = -sin * mx + cos * my
-    return ux, uy
-
-
-def shooting_field(s, y: ShootingState, args, *, rigid: bool = False) -> ShootingState:
-    r"""$((\cos\psi)', (\sin\psi)', m')$. With `rigid=True` the tubes are torsionally
-    rigid ($GJ \to \infty$), which gives the first-order initial guess."""
-    robot, translation, section = args
-    EI, GJ = robot.bending_stiffness, robot.torsional_stiffness
-    kappa, tau = precurvature_at(robot, translation, s, section)
-    _, uy = _bending(EI, kappa, section.present, y.cos, y.sin)
-    rate = section.present * (tau if rigid else tau + y.torque / GJ)
-    return ShootingState(
-        cos=-y.sin * rate, sin=y.cos * rate, torque=-section.present * EI * kappa * uy
-    )
-
-
-def full_field(s, y: FullState, args) -> FullState:
-    """The shooting field plus twist angles, backbone kinematics and energy density."""
-    robot, translation, section = args
-    EI, GJ = robot.bending_stiffness, robot.torsional_stiffness
-    kappa, tau = precurvature_at(robot, translation, s, section)
-    present = section.present
-    ux, uy = _bending(EI, kappa, present, y.cos, y.sin)
-    rate = tau + y.torque / GJ
-    u1 = jnp.stack([ux[0], uy[0], rate[0]])
-    denergy = jnp.sum(present * (0.5 * EI * ((ux - kappa) ** 2 + uy**2) + 0.5 * y.torque**2 / GJ))
-    rate = present * rate
-    return FullState(
-        twist=rate,
-        cos=-y.sin * rate,
-        sin=y.cos * rate,
-        torque=-present * EI * kappa * uy,
-        position=y.rotation[:, 2],
-        rotation=y.rotation @ hat(u1),
-        energy=denergy,
-    )
+        if y.position is not None:
+            out["position"] = F[:, 2]
+        if y.twist is not None:
+            out["twist"] = rate
+        if y.energy is not None:
+            ux = c * Mx + sn * My
+            out["energy"] = jnp.sum(
+                present
+                * (0.5 * self.EI * ((ux - kappa) ** 2 + uy**2) + 0.5 * y.torque**2 / self.GJ)
+            )
+        if y.work is not None:
+            out["work"] = force @ F[:, 2]
+        return State(**out)
 
 
 def hat(u: Float[Array, " 3"]) -> Float[Array, "3 3"]:

@@ -165,8 +165,6 @@ def solve_many(
     per_device = max(1, -(-int(chunk_size) // len(devices)))
     chunk = per_device * len(devices)
     sharding = NamedSharding(_mesh(devices), PartitionSpec("batch"))
-    if isinstance(integrator, FixedSteps):
-        integrator = integrator.for_robot(robot)
     options = dict(integrator=integrator, max_steps=int(max_steps), **solve_options)
     dtype = jnp.result_type(float)
     total = rotation.shape[0]
@@ -192,7 +190,7 @@ def solve_many(
 
 
 # The options of `solve` that `solve_batch` takes with the same meaning.
-_BATCH_OPTIONS = frozenset({"rtol", "atol", "branch"})
+_BATCH_OPTIONS = frozenset({"rtol", "atol", "branch", "tip_force", "tip_moment", "gravity"})
 
 
 def _solve_many_batched(
