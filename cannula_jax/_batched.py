@@ -118,7 +118,9 @@ def _evaluate(field, rotation, x, secs, integrator, substeps, found, ok, rtol, a
         base_force = internal_force(field.loads, field.line_mass, field.tips, beyond, 0.0)
     finite = jnp.all(jnp.isfinite(residual)) & jnp.all(jnp.isfinite(tip_position))
     small = jnp.max(jnp.abs(residual)) <= 100 * (atol + rtol * jnp.max(jnp.abs(x)))
-    result = RESULTS.where(found["converged"], RESULTS.successful, RESULTS.max_steps_reached)
+    result = RESULTS.where(
+        found["converged"], RESULTS.successful, RESULTS.nonlinear_max_steps_reached
+    )
     result = RESULTS.where(
         (result == RESULTS.successful) & ~(finite & small), RESULTS.residual_too_large, result
     )

@@ -313,8 +313,10 @@ def integrate(
         # batched `on` it becomes a select (both run).
         y1, ys = jax.lax.cond(on, run, skip, y)
         if observe is not None:
-            for k in range(points):
-                acc = observe(jtu.tree_map(lambda v: v[k], ys), acc)
+            # A loop rather than `points` copies of `observe`: much less to compile.
+            acc = jax.lax.fori_loop(
+                0, points, lambda k, acc: observe(jtu.tree_map(lambda v: v[k], ys), acc), acc
+            )
         return (y1, acc), (ys if save else None)
 
     (y1, acc), ys = jax.lax.scan(body, (y0, acc0), (sections, active))

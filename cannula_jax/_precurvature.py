@@ -75,8 +75,10 @@ class AbstractPrecurvature(eqx.Module):
 
 def _as_float_array(value, name: str) -> Array:
     array = jnp.asarray(value)
-    if not jnp.issubdtype(array.dtype, jnp.floating):
-        array = array.astype(jnp.result_type(float))
+    # A strong dtype: a Python float would give a weakly typed leaf, and robots built from
+    # floats and from arrays would then compile separately.
+    dtype = array.dtype if jnp.issubdtype(array.dtype, jnp.floating) else jnp.result_type(float)
+    array = jnp.asarray(array, dtype=dtype)
     return array
 
 

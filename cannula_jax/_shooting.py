@@ -46,6 +46,8 @@ the design, the actuation and the loads come from the implicit function theorem 
 (optimistix's implicit adjoint, in `_solve`).
 """
 
+import itertools
+
 import jax
 import jax.numpy as jnp
 
@@ -158,19 +160,25 @@ def _rows(a):
 
 
 def det(a):
-    """Determinant of a small matrix given as nested lists of scalars."""
+    """Determinant of a small matrix given as nested lists of scalars, by Laplace expansion
+    with shared minors (the minors of the last rows are reused by every row above): about
+    100 products for 5 x 5, all fused, where a LAPACK call per saved point would cost more
+    than the integration step it checks."""
     n = len(a)
-    if n == 1:
-        return a[0][0]
-    if n == 2:
-        return a[0][0] * a[1][1] - a[0][1] * a[1][0]
-    if n == 3:
-        return (
-            a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
-            - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
-            + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])
-        )
-    return eliminate(a, None)[1]
+    # minors[cols] = det of rows (n - len(cols))..n-1 restricted to the columns `cols`.
+    minors = {(j,): a[n - 1][j] for j in range(n)}
+    for size in range(2, n + 1):
+        row = n - size
+        new = {}
+        for cols in itertools.combinations(range(n), size):
+            terms = []
+            for position, j in enumerate(cols):
+                rest = cols[:position] + cols[position + 1 :]
+                term = a[row][j] * minors[rest]
+                terms.append(term if position % 2 == 0 else -term)
+            new[cols] = sum(terms[1:], terms[0])
+        minors = new
+    return minors[tuple(range(n))]
 
 
 def eliminate(a, rhs):
@@ -313,8 +321,7 @@ def newton_step(field, rotation, x, secs, integrator, substeps, rtol, atol, acti
         differentiable=False,
     )
     r = conditions(field, end)
-    delta, _ = eliminate(_rows(jac), [r[i] for i in range(r.shape[0])])
-    delta = jnp.stack(delta)
+    delta = jnp.stack(eliminate(_rows(jac), [r[i] for i in range(r.shape[0])])[0])
     new = x - delta
     finite = jnp.all(jnp.isfinite(new))
     small = jnp.all(jnp.abs(delta) < atol + rtol * jnp.abs(new))

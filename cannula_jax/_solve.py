@@ -198,7 +198,9 @@ def _solve_core(
     work = end.work if end.work is not None else jnp.zeros((), dtype)
     finite = jnp.all(jnp.isfinite(residual)) & jnp.all(jnp.isfinite(end.position))
     small = jnp.max(jnp.abs(residual)) <= 100 * (atol + rtol * jnp.max(jnp.abs(x)))
-    result = RESULTS.where(found["converged"], RESULTS.successful, RESULTS.max_steps_reached)
+    result = RESULTS.where(
+        found["converged"], RESULTS.successful, RESULTS.nonlinear_max_steps_reached
+    )
     ok = result == RESULTS.successful
     result = RESULTS.where(ok & ~(finite & small), RESULTS.residual_too_large, result)
     result = RESULTS.where(actuation_ok, result, RESULTS.invalid_actuation)
@@ -335,6 +337,8 @@ def solve(
     """
     rotation, translation = check_actuation("solve", robot, rotation, translation)
     dtype = jnp.result_type(float)
+    # Arrays, never lists (which a jit would treat as static and compile per value).
+    rotation, translation = jnp.asarray(rotation, dtype), jnp.asarray(translation, dtype)
     loads = make_loads("solve", robot, tip_force, tip_moment, gravity, dtype)
     check_guess("solve", robot, initial_guess, loads is not None)
     check_branch("solve", branch)

@@ -20,8 +20,10 @@ from ._precurvature import AbstractPrecurvature, Straight, _concrete
 
 def _field(value, name: str) -> Array:
     array = jnp.asarray(value)
-    if not jnp.issubdtype(array.dtype, jnp.floating):
-        array = array.astype(jnp.result_type(float))
+    # A strong dtype: a Python float would give a weakly typed leaf, and robots built from
+    # floats and from arrays would then compile separately.
+    dtype = array.dtype if jnp.issubdtype(array.dtype, jnp.floating) else jnp.result_type(float)
+    array = jnp.asarray(array, dtype=dtype)
     if array.ndim != 0:
         raise ValueError(f"Tube: `{name}` must be a scalar; got shape {array.shape}.")
     return array

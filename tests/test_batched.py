@@ -45,40 +45,37 @@ def test_solve_batch_flags_an_invalid_element(batch):
 
 
 @pytest.mark.slow  # duplicated by a faster test; run with -m slow
-def test_solve_batch_newton_jacobian_is_the_derivative_of_the_residual(test_robot):
-    # The variational equations stepped with the tableau must equal forward-mode autodiff
-    # of the same discrete residual.
-    from cannula_jax import _batched as b, _shooting
+def test_variational_jacobian_is_the_derivative_of_the_tip_conditions(test_robot):
+    # The tangents integrated with the field's own linearisation must equal forward-mode
+    # autodiff of the same discrete tip conditions, loaded and unloaded.
+    from cannula_jax import _loads, _shooting, _vector_field
 
-    integrator = cj.FixedSteps().for_robot(test_robot)
     rotation = jnp.array([0.3, -1.2, 2.0])
     translation = jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION)
     secs = _shooting.stacked_sections(test_robot, translation)
-    field = b._Field(test_robot, translation)
+    integrator = cj.FixedSteps()
+    substeps = integrator.substeps(test_robot)
+    load = _loads.Loads(jnp.array([0.02, -0.01, 0.03]), jnp.array([0.0, 1e-4, 2e-4]), jnp.zeros(3))
+    for loads, x in ((None, [1.5, -0.7, 0.4]), (load, [1.5, -0.7, 0.4, 0.3, -0.2])):
+        field = _vector_field.Field(test_robot, translation, loads)
 
-    def residual_and_jacobian(zeta):
-        _, state, tangents = b._start(field, test_robot, rotation, translation, list(zeta))
-        active = jnp.ones(secs.lower.shape, bool)
-        (end, tangents_end), _ = b._integrate(
-            integrator, field.variational, (state, tangents), secs, active
+        def conditions(x):
+            end, _, _, _ = _shooting.shoot(field, rotation, x, secs, integrator, substeps)
+            return _shooting.conditions(field, end)
+
+        x = jnp.asarray(x)
+        end, J, _, _ = _shooting.shoot(
+            field, rotation, x, secs, integrator, substeps, tangents=True
         )
-        r, J = b._residual_jacobian(field, tangents_end, end[2])
-        return jnp.stack(r), jnp.array([[x for x in row] for row in J])
-
-    zeta = jnp.array([1.5, -0.7, 0.4])
-    r, J = residual_and_jacobian(zeta)
-    J_ad = jax.jacfwd(lambda z: residual_and_jacobian(z)[0])(zeta)
-    assert_close("jacobian", J, J_ad, atol=1e-10, rtol=1e-9)
-    # and the residual is the one solve uses
-    args = (test_robot, rotation, translation, integrator, secs)
-    assert_close("residual", r, _shooting.residual(zeta, args), atol=1e-12)
+        assert_close("conditions", _shooting.conditions(field, end), conditions(x), atol=1e-12)
+        assert_close("jacobian", J, jax.jacfwd(conditions)(x), atol=1e-10, rtol=1e-9)
 
 
-def test_rigid_guess_of_every_start_from_two_coefficient_matrices(test_robot):
-    # The torsionally rigid guess is sum_j A_ij sin(psi_j - psi_i) + B_ij cos(...) at the base;
-    # it must equal the rigid field integrated by `solve` (exactly without torsion, to the
+def test_rigid_guess_from_the_coefficient_matrices_is_the_rigid_integration(test_robot):
+    # The rigid guess -grad E_b / GJ from P, Q must equal integrating the torsionally rigid
+    # field's moments m_i' = -w_i u_iy along the rigid shape (exactly without torsion, to the
     # integration error with a helix), at any base rotation.
-    from cannula_jax import _batched as b, _shooting
+    from cannula_jax import _guess, _integrator, _shooting, _vector_field
 
     helix = cj.Robot(
         [
@@ -94,13 +91,22 @@ def test_rigid_guess_of_every_start_from_two_coefficient_matrices(test_robot):
     ]
     rng = np.random.default_rng(0)
     for robot, translation, integrator, tol in cases:
-        integrator = integrator.for_robot(robot)
         translation = jnp.asarray(translation)
         secs = _shooting.stacked_sections(robot, translation)
-        active = jnp.ones(secs.lower.shape, bool)
-        A, B = b._guess_coefficients(robot, translation, secs, integrator, active)
+        field = _vector_field.Field(robot, translation)
+        substeps = integrator.substeps(robot)
+        P, Q = _guess.coefficients(field, secs, integrator, substeps)
         for rotation in rng.uniform(-np.pi, np.pi, (4, robot.num_tubes)):
             rotation = jnp.asarray(rotation)
-            expected = _shooting.rigid_guess(robot, rotation, translation, integrator, secs)
-            got = b._guess(robot, rotation, translation, A, B)
+            phi = _guess.actuator_angles(field, rotation)
+            y0 = _vector_field.State(cos=jnp.cos(phi), sin=jnp.sin(phi), torque=jnp.zeros_like(phi))
+            end, _, _ = _integrator.integrate(
+                integrator,
+                lambda s, y, sec: field(s, y, sec, rigid=True),
+                y0,
+                secs,
+                substeps=substeps,
+            )
+            expected = -end.torque / field.GJ
+            got = _guess.rigid_guess(field, P, Q, phi)
             assert_close("rigid guess", got, expected, atol=tol * float(jnp.max(jnp.abs(expected))))

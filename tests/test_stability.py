@@ -46,10 +46,10 @@ def test_two_tube_threshold_one_solution_below_three_above(unequal, transmission
 @pytest.mark.parametrize("fraction", [0.5, 0.98, 1.02, 1.5])
 def test_margin_of_planar_solution_is_the_closed_form(unequal, transmission, fraction):
     robot, translation, lam = two_tube_near_threshold(fraction, transmission, unequal)
-    # From the rigid guess at a relative rotation of pi, Newton sits on the planar
-    # equilibrium (zero torques); `nearest` keeps it even when it is unstable.
+    # The planar equilibrium at a relative rotation of pi has zero torques; Newton from
+    # there with `nearest` keeps it even when it is unstable.
     with pytest.warns(cj.UnstableEquilibriumWarning) if fraction > 1 else nullcontext():
-        sol = cj.solve(robot, PI_APART, translation, branch="nearest")
+        sol = cj.solve(robot, PI_APART, translation, initial_guess=jnp.zeros(2), branch="nearest")
     np.testing.assert_allclose(sol.base_torque, 0.0, atol=1e-12)
     expected = closed_form_margin(lam, 0.1, transmission)
     # Within the default integrator's accuracy (the margin is a determinant of order 1).
@@ -81,7 +81,9 @@ def test_margin_gradient_matches_closed_form():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", cj.NestingWarning)
             r = cj.Robot(tubes)
-        return cj.solve(r, PI_APART, translation, branch="nearest").stability_margin
+        return cj.solve(
+            r, PI_APART, translation, initial_guess=jnp.zeros(2), branch="nearest"
+        ).stability_margin
 
     # Forward mode (one tangent) compiles faster than reverse here; both go through the
     # implicit adjoint of the root find.
@@ -113,8 +115,12 @@ def test_reference_case_with_three_equilibria():
     assert bool(default.stable)
     tip = np.asarray(default.tip_position)
     assert min(np.max(np.abs(tip - r["tip_position_m"])) for r in refs[:2]) < 1e-6
+    # Newton from (near) the unstable one stays there with `nearest`, and warns.
+    unstable = jax.tree.map(lambda x: x[matched[2]], found)
     with pytest.warns(cj.UnstableEquilibriumWarning):
-        nearest = cj.solve(robot, alpha, beta, branch="nearest")
+        nearest = cj.solve(
+            robot, alpha, beta, initial_guess=1.001 * unstable.base_twist_rate, branch="nearest"
+        )
     np.testing.assert_allclose(nearest.tip_position, refs[2]["tip_position_m"], atol=1e-6)
 
 
