@@ -27,7 +27,7 @@ import numpy as np
 
 from ._custom_types import Array, ArrayLike, Bool, Float, Int
 from ._guess import start_table
-from ._integrator import AbstractIntegrator, FixedSteps
+from ._integrator import AbstractIntegrator, FixedSteps, static_substeps
 from ._loads import Loads, internal_force, make_loads
 from ._robot import Robot
 from ._search import lanes as run_lanes
@@ -149,7 +149,7 @@ def _evaluate(field, rotation, x, secs, integrator, substeps, found, ok, rtol, a
 
 
 def _chunk(robot, rotations, translations, loads, guesses, real, integrator, options):
-    rtol, atol, max_steps, lanes, branch = options
+    rtol, atol, max_steps, lanes, branch, substeps = options
 
     def setup(rotation, translation, load):
         actuation_ok, parameters_ok, rotation, field, secs = prepare(
@@ -161,7 +161,8 @@ def _chunk(robot, rotations, translations, loads, guesses, real, integrator, opt
     ok = actuation_ok & parameters_ok & real
     # Sections of zero length in every element are skipped by a branch of the whole chunk.
     active = jnp.any(secs.upper > secs.lower, axis=0)
-    substeps = integrator.substeps(robot)
+    if substeps is None:
+        substeps = integrator.substeps(robot)
 
     def field_of(e):
         load = None if loads is None else jax.tree.map(lambda v: v[e], loads)
@@ -384,7 +385,7 @@ def solve_batch(
         # much of its time waiting for its slowest one; a GPU wants them all.
         lanes = min(128, max(16, per_device // 32)) if devices[0].platform == "cpu" else per_device
     lanes = int(min(per_device, lanes))
-    options = (rtol, atol, int(max_steps), lanes, branch)
+    options = (rtol, atol, int(max_steps), lanes, branch, static_substeps(integrator, robot))
     from tqdm.auto import tqdm
 
     def rows(array, index):

@@ -22,7 +22,7 @@ import numpy as np
 
 from ._custom_types import Array, ArrayLike, Bool, Float, Int
 from ._guess import actuator_angles, coefficients, rigid_guess, start_table
-from ._integrator import AbstractIntegrator, FixedSteps
+from ._integrator import AbstractIntegrator, FixedSteps, static_substeps
 from ._loads import make_loads
 from ._robot import Robot
 from ._solution import Solution
@@ -356,15 +356,17 @@ def equilibria(
         rtol,
         atol,
         int(max_steps),
+        static_substeps(integrator, robot),
     )
     return jtu.tree_map(lambda x: x[: len(index)], sols)
 
 
 @eqx.filter_jit
 def _solve_from_each(robot, rotation, translation, loads, guesses, *options):
-    return jax.vmap(lambda g: _solve(robot, rotation, translation, loads, g, *options, "nearest"))(
-        guesses
-    )
+    *options, substeps = options
+    return jax.vmap(
+        lambda g: _solve(robot, rotation, translation, loads, g, *options, "nearest", substeps)
+    )(guesses)
 
 
 class SnapCheck(eqx.Module):

@@ -46,7 +46,7 @@ import jax
 import jax.numpy as jnp
 
 from ._custom_types import Array, ArrayLike, BoolScalar, Float, IntScalar, Scalar
-from ._integrator import AbstractIntegrator, FixedSteps
+from ._integrator import AbstractIntegrator, FixedSteps, static_substeps
 from ._jacobian import jacobian_and_solution
 from ._loads import make_loads
 from ._robot import Robot
@@ -481,7 +481,14 @@ def inverse_kinematics(
     dtype = jnp.result_type(float)
     loads = make_loads("inverse_kinematics", robot, tip_force, tip_moment, gravity, dtype)
     tol = default_tolerance(dtype)
-    seed_options = (integrator, tol, tol, int(max_steps), "nearest")
+    seed_options = (
+        integrator,
+        tol,
+        tol,
+        int(max_steps),
+        "nearest",
+        static_substeps(integrator, robot),
+    )
     if q0 is None:
         seed_rotation, seed_translation = sample_actuations(
             robot,

@@ -174,8 +174,13 @@ class FixedSteps(AbstractIntegrator):
 
         def interval(y, j):
             start = j * (h * substeps)
-            if isinstance(substeps, int) and substeps == 1:
-                y = step(start, y)
+            if isinstance(substeps, int):
+                # Known when tracing (a concrete robot): a loop of static length, which
+                # every autodiff mode goes through.
+                if substeps == 1:
+                    y = step(start, y)
+                else:
+                    y = jax.lax.fori_loop(0, substeps, lambda k, y: step(start + k * h, y), y)
             elif differentiable:
                 # Reverse-mode autodiff needs a loop of static length: skip the surplus.
                 def sub(y, k):
@@ -323,3 +328,16 @@ def integrate(
     if save:
         ys = jtu.tree_map(lambda v: v.reshape((-1,) + v.shape[2:]), ys)
     return y1, ys, acc
+
+
+def static_substeps(integrator: AbstractIntegrator, robot) -> int | None:
+    """`integrator.substeps(robot)` as a Python int when the robot's numbers are concrete
+    (so the compiled loops have static lengths), else `None` (the rule is then evaluated on
+    the traced robot inside the computation: the same number either way)."""
+    value = integrator.substeps(robot)
+    if isinstance(value, int):
+        return value
+    try:
+        return int(value)
+    except (TypeError, jax.errors.ConcretizationTypeError, jax.errors.TracerIntegerConversionError):
+        return None

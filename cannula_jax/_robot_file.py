@@ -18,6 +18,11 @@ precurvature = { kind = "arc", start_mm = 190, curvature_per_m = 25 }
 [actuation]
 rotation_deg = [0, 0, 0]      # alpha_i, one per tube, innermost first
 translation_mm = [-120, -100, -80]   # beta_i <= 0
+
+[load]                        # optional, world frame
+tip_force_n = [0, 0.05, 0]    # on the innermost tube's tip
+tip_moment_nm = [0, 0, 0]
+gravity_m_s2 = [0, -9.81, 0]  # needs `density_kg_m3` in every tube
 ```
 
 The precurvature kinds mirror the Python classes: `"straight"` ([`Straight`][]), `"arc"`
@@ -47,7 +52,7 @@ from ._precurvature import AbstractPrecurvature, Arc, Helix, Piecewise, Straight
 from ._robot import NestingWarning, Robot, actuation_violations
 from ._tube import Tube
 
-_TOP_KEYS = ("name", "description", "idealised_nesting", "tube", "actuation")
+_TOP_KEYS = ("name", "description", "idealised_nesting", "tube", "actuation", "load")
 _TUBE_KEYS = (
     "name",
     "outer_diameter_mm",
@@ -57,8 +62,10 @@ _TUBE_KEYS = (
     "shear_modulus_gpa",
     "length_mm",
     "precurvature",
+    "density_kg_m3",
 )
 _ACTUATION_KEYS = ("rotation_deg", "translation_mm")
+_LOAD_KEYS = ("tip_force_n", "tip_moment_nm", "gravity_m_s2")
 _PRECURVATURE_KEYS = {
     "straight": ("kind",),
     "arc": ("kind", "curvature_per_m", "radius_mm", "start_mm"),
@@ -99,8 +106,11 @@ class RobotFile:
     - `tube_names`: one name per tube (`"tube 1"`, ... where the file gives none).
     - `name`, `description`: the file's own, or `None`.
     - `path`: where it was read from (`None` for [`robot_from_dict`][]).
+    - `tip_force`, `tip_moment`, `gravity`: the file's `[load]` (world frame, N, N m,
+      m/s^2), each `None` if not given; `loads` is them as keywords for [`solve`][].
 
-    So `cj.solve(f.robot, f.rotation, f.translation)` solves the file's default actuation.
+    So `cj.solve(f.robot, f.rotation, f.translation, **f.loads)` solves the file's
+    default actuation under its load.
     """
 
     robot: Robot
@@ -110,6 +120,15 @@ class RobotFile:
     name: str | None = None
     description: str | None = None
     path: pathlib.Path | None = None
+    tip_force: np.ndarray | None = None
+    tip_moment: np.ndarray | None = None
+    gravity: np.ndarray | None = None
+
+    @property
+    def loads(self) -> dict:
+        """The file's loads as keyword arguments of [`solve`][] (only those given)."""
+        given = dict(tip_force=self.tip_force, tip_moment=self.tip_moment, gravity=self.gravity)
+        return {k: v for k, v in given.items() if v is not None}
 
 
 def load_robot(path: str | pathlib.Path) -> RobotFile:
@@ -360,6 +379,7 @@ def _tube(index, table, problems) -> tuple[Tube | None, str, dict]:
             lambda x: None if -1.0 < x <= 0.5 else "outside (-1, 0.5]",
         ),
         "length_mm": ("a positive length in mm, base to tip", _positive),
+        "density_kg_m3": ("a positive density in kg/m^3 (nitinol: about 6450)", _positive),
     }
     for key, (expected, check) in specs.items():
         if key in table:
@@ -389,6 +409,7 @@ def _tube(index, table, problems) -> tuple[Tube | None, str, dict]:
             youngs_modulus=values["youngs_modulus_gpa"] * 1e9,
             length=values["length_mm"] * 1e-3,
             precurvature=precurvature,
+            density=values.get("density_kg_m3"),
             **material,
         )
     except ValueError as error:  # a check of Tube's own that the file checks missed
@@ -457,6 +478,28 @@ def _build(data: Mapping, source: str, path: pathlib.Path | None) -> RobotFile:
             "translations beta_i <= 0, one per tube, innermost first",
             n,
         )
+    load = data.get("load", {})
+    where = "[load] "
+    if not isinstance(load, Mapping):
+        problems.append(f"`load`: expected a table; got {load!r}.")
+        load = {}
+    _unknown_keys(load, _LOAD_KEYS, where, problems)
+    loads = {}
+    for key, name, expected in (
+        ("tip_force_n", "tip_force", "a world-frame tip force [fx, fy, fz] in N"),
+        ("tip_moment_nm", "tip_moment", "a world-frame tip moment [mx, my, mz] in N m"),
+        ("gravity_m_s2", "gravity", "a world-frame gravity [gx, gy, gz] in m/s^2"),
+    ):
+        if key in load:
+            value = _numbers(load, key, where, problems, expected, 3)
+            loads[name] = None if value is None else np.asarray(value, dtype=float)
+    if "gravity_m_s2" in load:
+        for k, table in enumerate(tables):
+            if isinstance(table, Mapping) and "density_kg_m3" not in table:
+                problems.append(
+                    f"{labels[k]}: missing `density_kg_m3`, needed by [load] `gravity_m_s2` "
+                    "(a tube is never silently weightless)."
+                )
     if problems:
         raise RobotFileError(source, problems)
 
@@ -487,4 +530,5 @@ def _build(data: Mapping, source: str, path: pathlib.Path | None) -> RobotFile:
         name=data.get("name"),
         description=data.get("description"),
         path=path,
+        **loads,
     )

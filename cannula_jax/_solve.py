@@ -10,7 +10,7 @@ import optimistix as optx
 
 from ._custom_types import ArrayLike, IntScalar
 from ._guess import start_table
-from ._integrator import AbstractIntegrator, FixedSteps
+from ._integrator import AbstractIntegrator, FixedSteps, static_substeps
 from ._loads import Loads, internal_force, make_loads
 from ._precurvature import _concrete
 from ._robot import Robot, actuation_is_valid, actuation_violations, tip_arc_lengths
@@ -80,6 +80,10 @@ class _Options(eqx.Module):
     max_steps: int = eqx.field(static=True)
     branch: str = eqx.field(static=True)
     warm: bool = eqx.field(static=True)
+    substeps: int | None = eqx.field(static=True)
+
+    def substeps_for(self, robot):
+        return self.integrator.substeps(robot) if self.substeps is None else self.substeps
 
 
 def _search(inputs):
@@ -89,7 +93,7 @@ def _search(inputs):
         robot, rotation, translation, loads
     )
     integrator = options.integrator
-    substeps = integrator.substeps(robot)
+    substeps = options.substeps_for(robot)
     table, primary = start_table(field, rotation, secs, integrator, substeps, PRIMARY_STARTS)
     if options.warm:
         table = jnp.concatenate([guess[None], table])
@@ -117,8 +121,7 @@ def _conditions_at(x, aux, inputs):
     del aux
     robot, rotation, translation, loads, _, options = inputs[:6]
     _, _, rotation, field, secs = prepare(robot, rotation, translation, loads)
-    integrator = options.integrator
-    end, _, _, _ = shoot(field, rotation, x, secs, integrator, integrator.substeps(robot))
+    end, _, _, _ = shoot(field, rotation, x, secs, options.integrator, options.substeps_for(robot))
     return conditions(field, end)
 
 
@@ -133,11 +136,12 @@ def _solve_core(
     atol: float,
     max_steps: int,
     branch: str,
+    substeps: int | None = None,
 ) -> tuple[Solution, IntScalar]:
     """The solve, and the index of the start whose equilibrium was returned (0: the
     warm start, or the lumped model's lowest minimum; see `_search`)."""
     dtype = jnp.result_type(float)
-    options = _Options(integrator, rtol, atol, max_steps, branch, guess is not None)
+    options = _Options(integrator, rtol, atol, max_steps, branch, guess is not None, substeps)
     # The branch is chosen by a search that is not differentiated (a while loop cannot be
     # reverse-differentiated, and its iterates are no business of the derivatives); the
     # root gets its derivatives from the implicit function theorem on the tip conditions
@@ -152,7 +156,7 @@ def _solve_core(
         robot, rotation, translation, loads
     )
     robot, translation = field.robot, field.translation
-    substeps = integrator.substeps(robot)
+    substeps = options.substeps_for(robot)
 
     end, _, margin, ys = shoot(
         field,
@@ -346,7 +350,17 @@ def solve(
     rtol = default_tolerance(dtype) if rtol is None else float(rtol)
     atol = default_tolerance(dtype) if atol is None else float(atol)
     solution = _solve(
-        robot, rotation, translation, loads, guess, integrator, rtol, atol, int(max_steps), branch
+        robot,
+        rotation,
+        translation,
+        loads,
+        guess,
+        integrator,
+        rtol,
+        atol,
+        int(max_steps),
+        branch,
+        static_substeps(integrator, robot),
     )
     if throw:
         result = _concrete(solution.result._value)

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._custom_types import Array, Bool, Float, Int
-from ._integrator import AbstractIntegrator, FixedSteps
+from ._integrator import AbstractIntegrator, FixedSteps, static_substeps
 from ._loads import Loads, make_loads
 from ._robot import Robot
 from ._solution import Solution
@@ -66,7 +66,9 @@ class Sweep(eqx.Module):
 
 
 @eqx.filter_jit
-def _sweep(robot, rotations, translations, loads, integrator, rtol, atol, max_steps, jump):
+def _sweep(
+    robot, rotations, translations, loads, integrator, rtol, atol, max_steps, jump, substeps
+):
     dtype = jnp.result_type(float)
     rotations = jnp.asarray(rotations, dtype)
     translations = jnp.asarray(translations, dtype)
@@ -79,7 +81,17 @@ def _sweep(robot, rotations, translations, loads, integrator, rtol, atol, max_st
         # The first point, and any point after a failed one (NaN unknowns), start from
         # scratch: Newton from NaN stops at once and the branch choice takes over.
         solution, taken = _solve_core(
-            robot, rotation, translation, load, x, integrator, rtol, atol, max_steps, "stable"
+            robot,
+            rotation,
+            translation,
+            load,
+            x,
+            integrator,
+            rtol,
+            atol,
+            max_steps,
+            "stable",
+            substeps,
         )
         new_twist = solution.twist[-1]
         jumped = jnp.max(jnp.abs(new_twist - twist)) > jump
@@ -173,7 +185,16 @@ def sweep(
     rtol = default_tolerance(dtype) if rtol is None else float(rtol)
     atol = default_tolerance(dtype) if atol is None else float(atol)
     solutions, snapped, continued = _sweep(
-        robot, rotations, translations, loads, integrator, rtol, atol, int(max_steps), float(jump)
+        robot,
+        rotations,
+        translations,
+        loads,
+        integrator,
+        rtol,
+        atol,
+        int(max_steps),
+        float(jump),
+        static_substeps(integrator, robot),
     )
     return Sweep(
         rotation=rotations,

@@ -1,0 +1,121 @@
+"""Right answers on real robots: the branch from scratch, flush tips, one discretisation,
+out-of-range parameters inside jit."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import assert_close, tube, two_tube_near_threshold
+
+import cannula_jax as cj
+
+
+def _random_actuations(robot, count, seed):
+    rotation, translation = cj.sample_actuations(robot, count, seed=seed, method="uniform")
+    return np.asarray(rotation), np.asarray(translation)
+
+
+@pytest.mark.parametrize("which", ["test_robot", "two_tube"])
+def test_default_is_the_lowest_energy_stable_equilibrium(which, test_robot):
+    # Against the multistart: wherever it finds several stable equilibria, the default
+    # answer from scratch is the one of lowest potential energy (and says it is multistable).
+    if which == "test_robot":
+        robot = test_robot
+        rotation, translation = _random_actuations(robot, 24, seed=11)
+    else:
+        robot, beta, _ = two_tube_near_threshold(1.4, transmission=0.05)
+        rng = np.random.default_rng(4)
+        rotation = np.stack([np.zeros(24), rng.uniform(0.5 * np.pi, 1.5 * np.pi, 24)], axis=1)
+        translation = np.tile(np.asarray(beta), (24, 1))
+    found = cj.equilibria_batch(robot, rotation, translation)
+    default = cj.solve_batch(robot, rotation, translation)
+    multi = np.asarray(found.num_stable) >= 2
+    assert multi.sum() >= 3, "the sample should contain multistable configurations"
+    for j in np.flatnonzero(multi):
+        lowest = int(found.lowest_stable[j])
+        assert bool(default.stable[j])
+        assert_close(
+            f"tip of configuration {j}",
+            default.tip_position[j],
+            found.tip_position[j, lowest],
+            atol=1e-7,
+        )
+        assert bool(default.multistable[j])
+    unique = np.asarray(found.num_stable) == 1
+    assert not np.any(np.asarray(default.multistable)[unique])
+
+
+def test_flush_tips_from_lengths_that_round_differently():
+    # Tips at 0.25 - 0.2 and 0.12 - 0.07 m: 0.04999999999999999 and 0.05000000000000001.
+    tips = (0.25 - 0.2, 0.12 - 0.07)
+    assert tips[0] < tips[1]
+    robot = cj.Robot(
+        [
+            tube(0.9e-3, 0.7e-3, 60e9, 0.33, 0.25, cj.Arc(curvature=10.0, start=0.19)),
+            tube(1.3e-3, 1.1e-3, 60e9, 0.33, 0.12, cj.Arc(curvature=6.0, start=0.09)),
+        ]
+    )
+    rotation = jnp.array([0.3, 1.1])
+    rounded = cj.solve(robot, rotation, jnp.array([-0.2, -0.07]))
+    assert bool(rounded.converged)
+    # The same robot with the tips exactly flush (0.05 m both).
+    exact = cj.solve(robot, rotation, jnp.array([-0.2, -0.07 - (tips[1] - tips[0])]))
+    assert_close("tip", rounded.tip_position, exact.tip_position, atol=1e-12)
+    # One cut, not two: no section of the length of the rounding.
+    from cannula_jax._robot import sections
+
+    cut = sections(robot, jnp.array([-0.2, -0.07]))
+    lengths = np.asarray(cut.upper - cut.lower)
+    assert np.all((lengths == 0) | (lengths > 1e-6))
+    # A tip really behind the next outer one is still refused, printed so that the two
+    # numbers differ.
+    with pytest.raises(ValueError, match=r"s = 0\.0\d* m\) must be at or beyond") as info:
+        cj.solve(robot, rotation, jnp.array([-0.2001, -0.07]))
+    message = str(info.value)
+    first, second = (part.split(" m")[0] for part in message.split("s = ")[1:3])
+    assert first != second
+
+
+def test_same_steps_traced_and_concrete():
+    # A strongly curved robot, whose step rule gives more than the minimum: inside jit over
+    # the robot the discretisation is the same as outside, so the tips agree to round-off.
+    robot = cj.Robot(
+        [
+            tube(0.9e-3, 0.7e-3, 60e9, 0.33, 0.25, cj.Arc(curvature=25.0, start=0.05)),
+            tube(1.3e-3, 1.1e-3, 60e9, 0.33, 0.12, cj.Arc(curvature=6.0, start=0.09)),
+        ]
+    )
+    integrator = cj.FixedSteps()
+    concrete = int(integrator.substeps(robot))
+    traced = int(jax.jit(integrator.substeps)(robot))
+    assert concrete == traced > 1
+    rotation, translation = jnp.array([0.2, 1.0]), jnp.array([-0.1, -0.05])
+    direct = cj.solve(robot, rotation, translation, branch="nearest").tip_position
+    jitted = jax.jit(
+        lambda r: cj.solve(r, rotation, translation, branch="nearest", throw=False).tip_position
+    )(robot)
+    assert_close("tip", jitted, direct, atol=1e-13)
+
+
+def test_out_of_range_parameter_inside_jit_is_flagged():
+    def build(nu):
+        return cj.Robot(
+            [
+                cj.Tube(1e-3, 0.8e-3, 60e9, 0.2, cj.Arc(10.0), poisson_ratio=nu),
+                cj.Tube(1.4e-3, 1.2e-3, 60e9, 0.1, cj.Arc(5.0), poisson_ratio=0.3),
+            ]
+        )
+
+    with pytest.raises(ValueError, match="poisson_ratio"):
+        build(19.0)
+
+    @jax.jit
+    def tip(nu):
+        sol = cj.solve(build(nu), jnp.array([0.0, 1.0]), jnp.array([-0.1, 0.0]), throw=False)
+        return sol.tip_position, sol.result._value
+
+    good, result = tip(0.33)
+    assert int(result) == int(cj.RESULTS.successful._value)
+    bad, result = tip(19.0)
+    assert int(result) == int(cj.RESULTS.invalid_parameters._value)
+    assert np.all(np.isnan(np.asarray(bad)))
