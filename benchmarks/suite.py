@@ -348,7 +348,8 @@ def work_precision(robot, base_translation, spread, size, seed):
     points, reference = [], {}
     print("  work-precision:", flush=True)
     for name, steps in size["wp"]:
-        integrator = cj.FixedSteps(solver=SOLVERS[name], steps=steps).for_robot(robot)
+        integrator = cj.FixedSteps(solver=SOLVERS[name], steps=steps)
+        per_section = integrator.points_per_section * int(integrator.substeps(robot))
         call = lambda: cj.solve_batch(
             robot,
             rotations,
@@ -377,13 +378,13 @@ def work_precision(robot, base_translation, spread, size, seed):
             if reference[key] is not None:
                 tip = np.asarray(result.tip_position[i])
                 errors.append(float(np.max(np.abs(reference[key] - tip))))
-        label = f"{name}, {integrator.steps} steps/section" + (
+        label = f"{name}, {per_section} steps/section" + (
             " (default)" if steps is None else ""
         )
         point = dict(
             label=label,
             solver=name,
-            steps=integrator.steps,
+            steps=per_section,
             us_per_solve=1e6 * t,
             max_tip_error_m=max(errors, default=np.nan),
             converged=float(np.mean(result.converged)),

@@ -97,7 +97,7 @@ def total_bending_angle(robot):
         prec = tube.precurvature
         if prec.is_piecewise_constant:
             if prec.starts.shape[0] == 0:
-                angles.append(jnp.zeros_like(tube.length))
+                angles.append(0.0 * tube.length)
                 continue
             ends = jnp.concatenate([prec.starts[1:], tube.length[None]])
             angles.append(jnp.sum(jnp.abs(prec.curvatures) * jnp.clip(ends - prec.starts, 0.0)))

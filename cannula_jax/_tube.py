@@ -227,7 +227,8 @@ class Tube(eqx.Module):
     def line_mass(self) -> Scalar:
         r"""$\rho A$, kg/m (0 if the density is unknown; gravity then refuses the robot)."""
         if self.density is None:
-            return jnp.zeros_like(self.outer_diameter)
+            # (0 * x rather than zeros_like(x), which would copy a sharding into shard_map.)
+            return 0.0 * self.outer_diameter
         return self.density * self.area
 
     @property
