@@ -204,6 +204,18 @@ def start_table(field, rotation, secs, integrator, substeps, count: int, active=
     shifts = jnp.asarray(retry_shifts(field.n, phi0.dtype))
     angles = jnp.concatenate([phi, phi0[None, :] + shifts])
     zetas = jax.vmap(lambda p: rigid_guess(field, P, Q, p))(angles)
-    extra = 2 if field.loaded else 0
-    table = jnp.concatenate([zetas, jnp.zeros((zetas.shape[0], extra), zetas.dtype)], axis=1)
-    return table, jnp.sum(valid)
+    if field.loaded:
+        moment = jnp.broadcast_to(base_moment_guess(field), (zetas.shape[0], 2))
+        zetas = jnp.concatenate([zetas, moment], axis=1)
+    return zetas, jnp.sum(valid)
+
+
+def base_moment_guess(field):
+    r"""The bending moment unknowns for the loads acting on the *straight* robot:
+    $m(0) = l + e_3	imesig(\ell_1 f + g\sum_iho_iA_i\ell_i^2/2ig)$ (the moment of the
+    loads about the base, first order in the deflection), over $\sum E_iI_i$."""
+    loads = field.loads
+    reach = jnp.maximum(field.tips, 0.0)
+    lever = reach[0] * loads.tip_force + loads.gravity * jnp.sum(field.line_mass * reach**2) / 2
+    moment = loads.tip_moment[:2] + jnp.stack([-lever[1], lever[0]])
+    return moment / jnp.sum(field.EI)
