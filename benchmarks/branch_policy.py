@@ -71,9 +71,7 @@ def run(count: int, seed: int = 0) -> dict:
             lambda: cj.solve_batch(robot, rotation, translation, chunk_size=chunk)
         )
         _, t_nearest = _timed(
-            lambda: cj.solve_batch(
-                robot, rotation, translation, chunk_size=chunk, branch="nearest"
-            )
+            lambda: cj.solve_batch(robot, rotation, translation, chunk_size=chunk, branch="nearest")
         )
         found, t_multistart = _timed(
             lambda: cj.equilibria_batch(robot, rotation, translation, progress=True)
@@ -88,7 +86,9 @@ def run(count: int, seed: int = 0) -> dict:
         is_lowest = has_stable & (distance < 1e-7) & np.asarray(default.stable)
         potential = np.asarray(found.potential_energy)
         stable = np.asarray(found.stable)
-        lowest_energy = np.where(has_stable, potential[np.arange(count), np.maximum(lowest, 0)], np.nan)
+        lowest_energy = np.where(
+            has_stable, potential[np.arange(count), np.maximum(lowest, 0)], np.nan
+        )
         excess = np.asarray(default.potential_energy) - lowest_energy
         misses = np.flatnonzero(has_stable & ~is_lowest)
         report[name] = dict(

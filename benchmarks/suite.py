@@ -320,6 +320,102 @@ def case(robot, base_translation, spread, fixed_rotation, size, seed):
     best = max(row["per_s"] for row in out["solve_batch"])
     out["ratio_batch_vs_scipy_shooting"] = best * out["scipy_shooting"]["median_ms"] / 1e3
     out["ratio_single_vs_scipy_shooting"] = out["scipy_shooting"]["median_ms"] / out["single_ms"]
+    out["loaded"] = loaded_case(
+        robot, fixed_rotation, base_translation, rotations, translations, out, size
+    )
+    return out
+
+
+def with_density(robot, density):
+    """The same robot with every tube given a density (kg/m^3)."""
+    return cj.Robot(
+        [
+            cj.Tube(
+                outer_diameter=t.outer_diameter,
+                inner_diameter=t.inner_diameter,
+                youngs_modulus=t.youngs_modulus,
+                length=t.length,
+                precurvature=t.precurvature,
+                shear_modulus=t.shear_modulus,
+                density=density,
+            )
+            for t in robot.tubes
+        ]
+    )
+
+
+def loaded_case(robot, fixed_rotation, base_translation, rotations, translations, unloaded, size):
+    """The same robot under a tip force, and under its own weight (nitinol, 6450 kg/m^3),
+    beside the unloaded figures of `case`: single-solve latency, `solve_batch` throughput,
+    and SciPy shooting of the loaded equations (`baselines.shooting_loaded`)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", cj.NestingWarning)
+        heavy = with_density(robot, 6450.0)
+    EI = float(jnp.sum(robot.bending_stiffness))
+    reach = float(robot.tubes[0].length + base_translation[0])
+    # A force that bends the tip by a few per cent of the length: F L^2 / EI ~ 0.1.
+    force = jnp.array([0.0, 0.1 * EI / reach**2, 0.0])
+    gravity = jnp.array([0.0, -9.81, 0.0])
+    a0, b0 = jnp.asarray(fixed_rotation), jnp.asarray(base_translation)
+    out = dict(tip_force_n=np.asarray(force).tolist(), gravity_m_s2=np.asarray(gravity).tolist())
+    for name, kwargs, r in (
+        ("tip_force", dict(tip_force=force), robot),
+        ("weight", dict(gravity=gravity), heavy),
+    ):
+        single = jax.jit(lambda a, b, r=r, kwargs=kwargs: cj.solve(r, a, b, throw=False, **kwargs))
+        t0 = time.perf_counter()
+        compiled = single.lower(a0, b0).compile()
+        compile_s = time.perf_counter() - t0
+        sol = jax.block_until_ready(compiled(a0, b0))
+        median, p10 = timed(compiled, a0, b0, repeats=size["repeats"])
+        count = min(max(size["batches"]), 10_000)
+        a, b = rotations[:count], translations[:count]
+        jax.block_until_ready(cj.solve_batch(r, a, b, **kwargs))
+        t0 = time.perf_counter()
+        batch = jax.block_until_ready(cj.solve_batch(r, a, b, **kwargs))
+        per_s = count / (time.perf_counter() - t0)
+        unloaded_per_s = next(
+            (row["per_s"] for row in unloaded["solve_batch"] if row["batch"] == count),
+            max(row["per_s"] for row in unloaded["solve_batch"]),
+        )
+        densities = [6450.0] * robot.num_tubes if name == "weight" else None
+        times, diffs = [], []
+        for i in range(size["scipy"]):
+            a_i = np.asarray(fixed_rotation) if i == 0 else rotations[i]
+            b_i = np.asarray(base_translation) if i == 0 else translations[i]
+            t0 = time.perf_counter()
+            ref = baselines.shooting_loaded(
+                robot,
+                a_i,
+                b_i,
+                tip_force=np.asarray(kwargs.get("tip_force", np.zeros(3))),
+                gravity=np.asarray(kwargs["gravity"]) if "gravity" in kwargs else None,
+                densities=densities,
+            )
+            times.append(time.perf_counter() - t0)
+            ours = np.asarray(sol.tip_position) if i == 0 else np.asarray(batch.tip_position[i])
+            if ref["success"] and np.all(np.isfinite(ours)):
+                diffs.append(float(np.max(np.abs(ref["tip_position"] - ours))))
+        scipy_ms = 1e3 * float(np.median(times))
+        out[name] = dict(
+            compile_solve_s=compile_s,
+            single_ms=1e3 * median,
+            single_p10_ms=1e3 * p10,
+            single_over_unloaded=median * 1e3 / unloaded["single_ms"],
+            solve_batch=dict(batch=count, per_s=per_s, converged=float(np.mean(batch.converged))),
+            batch_over_unloaded=per_s / unloaded_per_s,
+            scipy_shooting_ms=scipy_ms,
+            scipy_max_tip_diff_m=max(diffs, default=np.nan),
+            scipy_agree_within_1um=int(sum(d < 1e-6 for d in diffs)),
+            ratio_single_vs_scipy_shooting=scipy_ms / (1e3 * median),
+            ratio_batch_vs_scipy_shooting=per_s * scipy_ms / 1e3,
+        )
+        print(
+            f"  loaded ({name}): single {1e3 * median:.3f} ms "
+            f"({out[name]['single_over_unloaded']:.2f}x unloaded), batch {per_s:.0f} /s "
+            f"({out[name]['batch_over_unloaded']:.2f}x unloaded), SciPy {scipy_ms:.1f} ms",
+            flush=True,
+        )
     return out
 
 
@@ -378,9 +474,7 @@ def work_precision(robot, base_translation, spread, size, seed):
             if reference[key] is not None:
                 tip = np.asarray(result.tip_position[i])
                 errors.append(float(np.max(np.abs(reference[key] - tip))))
-        label = f"{name}, {per_section} steps/section" + (
-            " (default)" if steps is None else ""
-        )
+        label = f"{name}, {per_section} steps/section" + (" (default)" if steps is None else "")
         point = dict(
             label=label,
             solver=name,
@@ -459,6 +553,29 @@ def table(res):
         ("single vs SciPy shooting", f"{res['ratio_single_vs_scipy_shooting']:.1f}x faster"),
         ("solve_batch vs SciPy shooting", f"{res['ratio_batch_vs_scipy_shooting']:.0f}x faster"),
     ]
+    for name in ("tip_force", "weight"):
+        row = res.get("loaded", {}).get(name)
+        if row is None:
+            continue
+        rows += [
+            (
+                f"loaded ({name}): single, compile",
+                f"{row['single_ms']:.3f} ms = {row['single_over_unloaded']:.2f}x unloaded, "
+                f"compile {row['compile_solve_s']:.1f} s",
+            ),
+            (
+                f"loaded ({name}): solve_batch {row['solve_batch']['batch']}",
+                f"{row['solve_batch']['per_s']:.0f} /s = {row['batch_over_unloaded']:.2f}x "
+                f"unloaded, converged {row['solve_batch']['converged']:.3f}",
+            ),
+            (
+                f"loaded ({name}): SciPy shooting",
+                f"{row['scipy_shooting_ms']:.1f} ms; single "
+                f"{row['ratio_single_vs_scipy_shooting']:.1f}x, batch "
+                f"{row['ratio_batch_vs_scipy_shooting']:.0f}x faster; max diff "
+                f"{row['scipy_max_tip_diff_m']:.1e} m",
+            ),
+        ]
     width = max(len(r[0]) for r in rows)
     for name, value in rows:
         print(f"  {name:<{width}}  {value}")
