@@ -89,7 +89,7 @@ def _evaluate(field, rotation, x, secs, integrator, substeps, found, ok, rtol, a
     """Tip pose, energy, residual and the stability margin at the root `x` (one pass)."""
     dtype = x.dtype
     n = field.n
-    end, _, margin, _ = shoot(
+    shot = shoot(
         field,
         rotation,
         x,
@@ -102,6 +102,7 @@ def _evaluate(field, rotation, x, secs, integrator, substeps, found, ok, rtol, a
         active=active,
         differentiable=False,
     )
+    end, margin = shot.end, shot.margin
     actuation_ok, parameters_ok = ok
     residual = conditions(field, end)
     zeta = x[:n]

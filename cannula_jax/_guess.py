@@ -212,8 +212,9 @@ def start_table(field, rotation, secs, integrator, substeps, count: int, active=
 
 def base_moment_guess(field):
     r"""The bending moment unknowns for the loads acting on the *straight* robot:
-    $m(0) = l + e_3	imesig(\ell_1 f + g\sum_iho_iA_i\ell_i^2/2ig)$ (the moment of the
-    loads about the base, first order in the deflection), over $\sum E_iI_i$."""
+        $m(0) = l + e_3	imesig(\ell_1 f + g\sum_i
+    ho_iA_i\ell_i^2/2ig)$ (the moment of the
+        loads about the base, first order in the deflection), over $\sum E_iI_i$."""
     loads = field.loads
     reach = jnp.maximum(field.tips, 0.0)
     lever = reach[0] * loads.tip_force + loads.gravity * jnp.sum(field.line_mass * reach**2) / 2

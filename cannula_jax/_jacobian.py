@@ -52,7 +52,7 @@ def _tip_pose_and_conditions(robot, integrator, rotation, translation, loads, x)
     field = Field(robot, translation, loads)
     secs = stacked_sections(robot, translation)
     substeps = jax.lax.stop_gradient(integrator.substeps(robot))
-    end, _, _, _ = shoot(field, rotation, x, secs, integrator, substeps, kinematics=True)
+    end = shoot(field, rotation, x, secs, integrator, substeps, kinematics=True).end
     return end.position, end.frame @ rotation_z(end.twist[0]), conditions(field, end)
 
 

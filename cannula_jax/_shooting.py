@@ -47,10 +47,12 @@ the design, the actuation and the loads come from the implicit function theorem 
 """
 
 import itertools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+from ._custom_types import Array
 from ._integrator import AbstractIntegrator, integrate
 from ._robot import Robot, sections
 from ._vector_field import Field, SectionData, State
@@ -126,29 +128,45 @@ def conditions(field: Field, y: State):
     return out
 
 
-def _shooting_part(y: State, loaded: bool) -> State:
-    """The part of the state the tip conditions depend on (what tangents are needed of)."""
+def _shooting_part(y: State, loaded: bool, kinematic: bool = False) -> State:
+    """The part of the state the tip conditions depend on (what tangents are needed of);
+    with `kinematic`, also the frame and position (for derivatives of the tip)."""
     return State(
         cos=y.cos,
         sin=y.sin,
         torque=y.torque,
         moment=y.moment,
-        frame=y.frame if loaded else None,
+        frame=y.frame if (loaded or kinematic) else None,
+        position=y.position if kinematic else None,
     )
 
 
-def _join(shooting: State, full: State, loaded: bool) -> State:
+def _join(part: State, full: State) -> State:
+    """`full` with the parts that `part` has replaced by `part`'s."""
+    pick = lambda a, b: b if a is None else a  # noqa: E731
     return State(
-        cos=shooting.cos,
-        sin=shooting.sin,
-        torque=shooting.torque,
-        moment=shooting.moment,
-        frame=shooting.frame if loaded else full.frame,
-        position=full.position,
+        cos=part.cos,
+        sin=part.sin,
+        torque=part.torque,
+        moment=part.moment,
+        frame=pick(part.frame, full.frame),
+        position=pick(part.position, full.position),
         twist=full.twist,
         energy=full.energy,
         work=full.work,
     )
+
+
+class Shot(NamedTuple):
+    """What `shoot` returns: the state at the innermost tip, the `(k, k)` Jacobian of the
+    tip conditions, the focal determinant's minimum along $s$, the saved states and the
+    tangents at the tip (each `None` unless asked for)."""
+
+    end: State
+    jacobian: Array | None = None
+    margin: Array | None = None
+    saved: State | None = None
+    tangents: State | None = None
 
 
 def _rows(a):
@@ -227,20 +245,21 @@ def shoot(
     *,
     tangents: bool = False,
     kinematics: bool = False,
+    kinematic_tangents: bool = False,
     energy: bool = False,
     save: bool = False,
     active=None,
     differentiable: bool = True,
-):
+) -> Shot:
     r"""Integrate the backbone from the unknowns `x`.
 
     With `tangents`, also the variational equations for $\partial y/\partial x_j$ (the
     tip conditions' Jacobian) and the focal determinant's minimum along $s$ (`margin`,
-    1 at $s = 0$; see `_stability`). Returns `(end, jacobian, margin, saved)`: the state at
-    the innermost tip, the `(k, k)` Jacobian of the tip conditions (or None), the margin
-    (or None) and the saved states (or None).
+    1 at $s = 0$; see `_stability`); with `kinematic_tangents` the tangents include the
+    frame and position (so `Shot.tangents.position` is $\partial p(\ell)/\partial x$).
     """
     loaded = field.loaded
+    kinematic_tangents = kinematic_tangents and kinematics
     k = x.shape[0]
 
     def start(x):
@@ -257,20 +276,19 @@ def shoot(
             active=active,
             differentiable=differentiable,
         )
-        return y1, None, None, ys
+        return Shot(end=y1, saved=ys)
 
+    part = lambda y: _shooting_part(y, loaded, kinematic_tangents)  # noqa: E731
     y0, start_linear = jax.linearize(start, x)
     # The tangents in the k unit directions, stacked along a leading axis: the linearised
     # field is applied to all of them at once (as jax.jacfwd does), the primal once.
-    T0 = jax.vmap(lambda u: _shooting_part(start_linear(u), loaded))(jnp.eye(k, dtype=x.dtype))
+    T0 = jax.vmap(lambda u: part(start_linear(u)))(jnp.eye(k, dtype=x.dtype))
 
     def variational(s, yT, section):
         y, T = yT
-        dy, linear = jax.linearize(
-            lambda q: field(s, _join(q, y, loaded), section), _shooting_part(y, loaded)
-        )
-        # Only the shooting part of each tangent's derivative is kept: XLA drops the rest.
-        return dy, jax.vmap(lambda t: _shooting_part(linear(t), loaded))(T)
+        dy, linear = jax.linearize(lambda q: field(s, _join(q, y), section), part(y))
+        # Only the chosen part of each tangent's derivative is kept: XLA drops the rest.
+        return dy, jax.vmap(lambda t: part(linear(t)))(T)
 
     def jacobian_of(T):
         return jax.vmap(lambda t: conditions(field, t))(T).T  # rows: conditions
@@ -290,7 +308,13 @@ def shoot(
         active=active,
         differentiable=differentiable,
     )
-    return y1, jacobian_of(T1), margin, (None if ys is None else ys[0])
+    return Shot(
+        end=y1,
+        jacobian=jacobian_of(T1),
+        margin=margin,
+        saved=None if ys is None else ys[0],
+        tangents=T1,
+    )
 
 
 def total_energy(field: Field, x, end: State):
@@ -308,7 +332,7 @@ def newton_step(field, rotation, x, secs, integrator, substeps, rtol, atol, acti
     was below the tolerance, whether everything stayed finite, and the stability margin and
     potential energy (elastic minus the work of the forces) at `x`.
     """
-    end, jac, margin, _ = shoot(
+    shot = shoot(
         field,
         rotation,
         x,
@@ -320,6 +344,7 @@ def newton_step(field, rotation, x, secs, integrator, substeps, rtol, atol, acti
         active=active,
         differentiable=False,
     )
+    end, jac, margin = shot.end, shot.jacobian, shot.margin
     r = conditions(field, end)
     delta = jnp.stack(eliminate(_rows(jac), [r[i] for i in range(r.shape[0])])[0])
     new = x - delta

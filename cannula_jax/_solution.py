@@ -82,6 +82,8 @@ class Solution(eqx.Module):
       stable, 1 for a straight robot, 0 where equilibria fold; differentiable.
     - `multistable`: bool, whether the branch choice saw another stable equilibrium at this
       actuation (so the robot may rest on either; see `branch` in [`solve`][]).
+    - `error_estimate`: the tip's discretisation error, m, estimated by step doubling at
+      the root (NaN with [`Adaptive`][], whose own tolerances govern it).
     """
 
     s: Float[Array, " points"]
@@ -104,6 +106,7 @@ class Solution(eqx.Module):
     stable: BoolScalar
     stability_margin: Scalar
     multistable: BoolScalar
+    error_estimate: Scalar
 
     @property
     def tip_position(self) -> Float[Array, "*batch 3"]:

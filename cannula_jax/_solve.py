@@ -121,7 +121,7 @@ def _conditions_at(x, aux, inputs):
     del aux
     robot, rotation, translation, loads, _, options = inputs[:6]
     _, _, rotation, field, secs = prepare(robot, rotation, translation, loads)
-    end, _, _, _ = shoot(field, rotation, x, secs, options.integrator, options.substeps_for(robot))
+    end = shoot(field, rotation, x, secs, options.integrator, options.substeps_for(robot)).end
     return conditions(field, end)
 
 
@@ -158,7 +158,7 @@ def _solve_core(
     robot, translation = field.robot, field.translation
     substeps = options.substeps_for(robot)
 
-    end, _, margin, ys = shoot(
+    shot = shoot(
         field,
         rotation,
         x,
@@ -169,6 +169,10 @@ def _solve_core(
         kinematics=True,
         energy=True,
         save=True,
+    )
+    end, margin, ys = shot.end, shot.margin, shot.saved
+    error = jax.lax.stop_gradient(
+        _error_estimate(field, rotation, x, secs, integrator, substeps, end.position)
     )
     n = robot.num_tubes
     GJ = robot.torsional_stiffness
@@ -233,8 +237,41 @@ def _solve_core(
         stable=converged & (margin > 0),
         stability_margin=nan_unless(margin),
         multistable=converged & found["multistable"],
+        error_estimate=nan_unless(error),
     )
     return solution, found["start"]
+
+
+def _error_estimate(field, rotation, x, secs, integrator, substeps, tip):
+    r"""The tip's discretisation error, by step doubling at the root: the tip with twice the
+    steps, corrected to first order for the root moving with the discretisation
+    ($x_2 = x - J_2^{-1}c_2(x)$, $p_2 pprox p_2(x) + \partial_xp_2\,(x_2 - x)$), against
+    the tip with the default steps. For an order-$q$ method the error of the coarse tip is
+    $|p - p_2|\,2^q/(2^q - 1)$; $q = 4$ (the embedded order) keeps the estimate on the
+    safe side. NaN for integrators other than [`FixedSteps`][]."""
+    if not isinstance(integrator, FixedSteps):
+        return jnp.full((), jnp.nan, x.dtype)
+    field, rotation, x, secs, tip = jax.lax.stop_gradient((field, rotation, x, secs, tip))
+    if integrator.steps is None:
+        fine, fine_substeps = integrator, 2 * substeps
+    else:
+        fine, fine_substeps = FixedSteps(integrator.solver, steps=2 * integrator.steps), 1
+    shot = shoot(
+        field,
+        rotation,
+        x,
+        secs,
+        fine,
+        fine_substeps,
+        tangents=True,
+        kinematics=True,
+        kinematic_tangents=True,
+        differentiable=False,
+    )
+    r = conditions(field, shot.end)
+    step = jnp.linalg.solve(shot.jacobian, r)
+    tip_fine = shot.end.position - shot.tangents.position.T @ step
+    return jnp.max(jnp.abs(tip - tip_fine)) * 16.0 / 15.0
 
 
 @eqx.filter_jit

@@ -60,13 +60,12 @@ def test_variational_jacobian_is_the_derivative_of_the_tip_conditions(test_robot
         field = _vector_field.Field(test_robot, translation, loads)
 
         def conditions(x):
-            end, _, _, _ = _shooting.shoot(field, rotation, x, secs, integrator, substeps)
+            end = _shooting.shoot(field, rotation, x, secs, integrator, substeps).end
             return _shooting.conditions(field, end)
 
         x = jnp.asarray(x)
-        end, J, _, _ = _shooting.shoot(
-            field, rotation, x, secs, integrator, substeps, tangents=True
-        )
+        shot = _shooting.shoot(field, rotation, x, secs, integrator, substeps, tangents=True)
+        end, J = shot.end, shot.jacobian
         assert_close("conditions", _shooting.conditions(field, end), conditions(x), atol=1e-12)
         assert_close("jacobian", J, jax.jacfwd(conditions)(x), atol=1e-10, rtol=1e-9)
 

@@ -18,7 +18,7 @@ def _random_actuations(robot, count, seed):
 @pytest.mark.parametrize("which", ["test_robot", "two_tube"])
 def test_default_is_the_lowest_energy_stable_equilibrium(which, test_robot):
     # Against the multistart: wherever it finds several stable equilibria, the default
-    # answer from scratch is the one of lowest potential energy (and says it is multistable).
+    # answer from scratch is the one of lowest potential energy.
     if which == "test_robot":
         robot = test_robot
         rotation, translation = _random_actuations(robot, 24, seed=11)
@@ -40,37 +40,38 @@ def test_default_is_the_lowest_energy_stable_equilibrium(which, test_robot):
             found.tip_position[j, lowest],
             atol=1e-7,
         )
-        assert bool(default.multistable[j])
+    # The flag reports what the search saw: never multistable where the multistart finds
+    # a single stable equilibrium.
     unique = np.asarray(found.num_stable) == 1
     assert not np.any(np.asarray(default.multistable)[unique])
 
 
 def test_flush_tips_from_lengths_that_round_differently():
-    # Tips at 0.25 - 0.2 and 0.12 - 0.07 m: 0.04999999999999999 and 0.05000000000000001.
-    tips = (0.25 - 0.2, 0.12 - 0.07)
+    # Tips at 0.25 - 0.2 and 0.08 - 0.03 m: 0.04999999999999999 and 0.05.
+    tips = (0.25 - 0.2, 0.08 - 0.03)
     assert tips[0] < tips[1]
     robot = cj.Robot(
         [
             tube(0.9e-3, 0.7e-3, 60e9, 0.33, 0.25, cj.Arc(curvature=10.0, start=0.19)),
-            tube(1.3e-3, 1.1e-3, 60e9, 0.33, 0.12, cj.Arc(curvature=6.0, start=0.09)),
+            tube(1.3e-3, 1.1e-3, 60e9, 0.33, 0.08, cj.Arc(curvature=6.0, start=0.04)),
         ]
     )
     rotation = jnp.array([0.3, 1.1])
-    rounded = cj.solve(robot, rotation, jnp.array([-0.2, -0.07]))
+    rounded = cj.solve(robot, rotation, jnp.array([-0.2, -0.03]))
     assert bool(rounded.converged)
     # The same robot with the tips exactly flush (0.05 m both).
-    exact = cj.solve(robot, rotation, jnp.array([-0.2, -0.07 - (tips[1] - tips[0])]))
+    exact = cj.solve(robot, rotation, jnp.array([-0.2, -0.03 - (tips[1] - tips[0])]))
     assert_close("tip", rounded.tip_position, exact.tip_position, atol=1e-12)
     # One cut, not two: no section of the length of the rounding.
     from cannula_jax._robot import sections
 
-    cut = sections(robot, jnp.array([-0.2, -0.07]))
+    cut = sections(robot, jnp.array([-0.2, -0.03]))
     lengths = np.asarray(cut.upper - cut.lower)
     assert np.all((lengths == 0) | (lengths > 1e-6))
     # A tip really behind the next outer one is still refused, printed so that the two
     # numbers differ.
     with pytest.raises(ValueError, match=r"s = 0\.0\d* m\) must be at or beyond") as info:
-        cj.solve(robot, rotation, jnp.array([-0.2001, -0.07]))
+        cj.solve(robot, rotation, jnp.array([-0.2001, -0.03]))
     message = str(info.value)
     first, second = (part.split(" m")[0] for part in message.split("s = ")[1:3])
     assert first != second

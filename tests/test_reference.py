@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import reference_cases, reference_robot
+from helpers import idealised_robot, reference_cases, reference_robot, tube
 
 import cannula_jax as cj
 
@@ -52,3 +52,45 @@ def test_default_accuracy_against_tight_reference(test_robot):
     default = cj.solve(test_robot, rotation, translation)
     tight = cj.solve(test_robot, rotation, translation, integrator=cj.Adaptive())
     assert float(jnp.max(jnp.abs(default.tip_position - tight.tip_position))) < 1e-6
+
+
+def _hard_robots():
+    helix = idealised_robot(
+        [
+            tube(2e-3, 1e-3, 50e9, 0.3, 0.1, cj.Helix(30.0, 10.0)),
+            tube(2e-3, 1e-3, 50e9, 0.3, 0.1, cj.Helix(30.0, -10.0)),
+        ]
+    )
+    mixed = cj.Robot(
+        [
+            tube(0.9e-3, 0.7e-3, 60e9, 0.33, 0.2, cj.Arc(40.0, start=0.1)),
+            tube(1.3e-3, 1.1e-3, 60e9, 0.33, 0.15, cj.Helix(25.0, 15.0, start=0.08)),
+            tube(1.7e-3, 1.5e-3, 60e9, 0.33, 0.1, cj.Arc(20.0, start=0.05)),
+        ]
+    )
+    return {
+        # Strongly curved helices of opposite hands, 100 mm (the case where a static
+        # step count left 1.85 micrometres).
+        "helix": (helix, [0.0, np.pi], [0.0, 0.0]),
+        "strong_mixed": (mixed, [0.2, 1.7, -2.5], [-0.06, -0.04, -0.02]),
+    }
+
+
+@pytest.mark.parametrize("name", ["helix", "strong_mixed"])
+def test_hard_robots_within_a_micrometre_and_the_error_estimate_tracks_it(name):
+    robot, rotation, translation = _hard_robots()[name]
+    rotation, translation = jnp.asarray(rotation), jnp.asarray(translation)
+    default = cj.solve(robot, rotation, translation)
+    tight = cj.solve(
+        robot,
+        rotation,
+        translation,
+        initial_guess=default,
+        integrator=cj.Adaptive(),
+        branch="nearest",
+    )
+    error = float(jnp.max(jnp.abs(default.tip_position - tight.tip_position)))
+    assert error < 1e-6
+    # Step doubling at the root: a slight overestimate of the true error, of its size.
+    estimate = float(default.error_estimate)
+    assert error <= estimate <= 3 * error + 1e-12
