@@ -1,5 +1,15 @@
-import jax
-import pytest
+import os
+
+# Tests time nothing, and most of their time is XLA compiling a few dozen programs: the
+# lowest backend optimisation level halves the compiles for ~30 % slower runs. Set before
+# JAX starts its backend; subprocesses (CLI tests, notebook kernels) inherit it.
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+    ).strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 # Tests run in float64 with strict rank promotion; the library itself never changes
 # global configuration.
