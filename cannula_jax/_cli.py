@@ -109,6 +109,41 @@ def _actuation(robot_file, rotation_deg, translation_mm):
     return rotation, translation
 
 
+def _load_options(command):
+    """`--tip-force-n`, `--tip-moment-nm` and `--gravity`, world frame (default: the
+    file's `[load]`)."""
+    for name, unit, what in (
+        ("--gravity", "m/s^2", "gravity (every tube needs `density_kg_m3`)"),
+        ("--tip-moment-nm", "N m", "tip moment on the innermost tube's tip"),
+        ("--tip-force-n", "N", "tip force on the innermost tube's tip"),
+    ):
+        command = click.option(
+            name,
+            callback=_parse_floats,
+            metavar="X,Y,Z",
+            help=f"World-frame {what}, {unit} (default: the file's [load]).",
+        )(command)
+    return command
+
+
+def _loads(robot_file, tip_force_n, tip_moment_nm, gravity) -> dict:
+    """The loads for the library: the file's `[load]`, overridden by the options."""
+    loads = dict(robot_file.loads)
+    for name, value, option in (
+        ("tip_force", tip_force_n, "--tip-force-n"),
+        ("tip_moment", tip_moment_nm, "--tip-moment-nm"),
+        ("gravity", gravity, "--gravity"),
+    ):
+        if value is None:
+            continue
+        if len(value) != 3:
+            raise click.BadParameter(
+                f"expected 3 numbers X,Y,Z (world frame); got {len(value)}.", param_hint=option
+            )
+        loads[name] = np.asarray(value, dtype=float)
+    return loads
+
+
 @contextlib.contextmanager
 def _user_errors(what: str):
     """Turn the library's input errors into a clean CLI message."""
@@ -214,6 +249,17 @@ def _print_solution(record: dict) -> None:
     ):
         click.echo(f"{name:<{width}}  {a:>14.2f}  {b:>16.2f}  {m:>17.5f}")
     click.echo(f"elastic energy: {record['energy_J']:.6g} J")
+    if "tip_force_N" in record:
+        vector = lambda v: "(" + ", ".join(f"{c:.4g}" for c in v) + ")"  # noqa: E731
+        click.echo(
+            f"loads (world): tip force {vector(record['tip_force_N'])} N, tip moment "
+            f"{vector(record['tip_moment_Nm'])} N m, gravity {vector(record['gravity_m_s2'])} "
+            "m/s^2"
+        )
+        click.echo(
+            f"base reaction: force {vector(record['base_force_N'])} N, moment "
+            f"{vector(record['base_moment_Nm'])} N m; work of the loads {record['work_J']:.4g} J"
+        )
 
 
 def _integrator(robot, steps: int):
@@ -229,14 +275,15 @@ def _integrator(robot, steps: int):
     return FixedSteps(steps=max(rule.points_per_section * int(rule.substeps(robot)), steps))
 
 
-def _save_solution_picture(solution, names, title, path) -> None:
+def _save_solution_picture(solution, names, title, path, tip_force=None) -> None:
     _use_agg()
     import matplotlib.pyplot as plt
 
     from ._plot import plot_backbone, plot_twist
 
     fig = plt.figure(figsize=(11, 5))
-    plot_backbone(solution, fig.add_subplot(1, 2, 1, projection="3d"), tube_names=names)
+    arrow = {} if tip_force is None else dict(tip_force=tip_force)
+    plot_backbone(solution, fig.add_subplot(1, 2, 1, projection="3d"), tube_names=names, **arrow)
     plot_twist(solution, fig.add_subplot(1, 2, 2), tube_names=names, title="twist angles")
     fig.suptitle(title)
     fig.tight_layout()
@@ -344,7 +391,19 @@ _ROBOT = click.argument(
     type=click.Path(dir_okay=False, writable=True),
     help="Save a picture (3D backbone and twist angles) to this PNG file.",
 )
-def solve(robot_file, rotation_deg, translation_mm, steps, as_json, backbone, plot):
+@_load_options
+def solve(
+    robot_file,
+    rotation_deg,
+    translation_mm,
+    steps,
+    as_json,
+    backbone,
+    plot,
+    tip_force_n,
+    tip_moment_nm,
+    gravity,
+):
     """Solve for the shape of the robot in ROBOT.toml.
 
     Prints the tip position and frame, the base torques, the elastic energy and whether
@@ -360,13 +419,15 @@ def solve(robot_file, rotation_deg, translation_mm, steps, as_json, backbone, pl
 
     robot_file = _load(robot_file)
     rotation, translation = _actuation(robot_file, rotation_deg, translation_mm)
-    with _user_errors("invalid actuation"), _quiet_stability_warning():
+    loads = _loads(robot_file, tip_force_n, tip_moment_nm, gravity)
+    with _user_errors("invalid input"), _quiet_stability_warning():
         integrator = _integrator(robot_file.robot, steps)
         solution = solve_(
-            robot_file.robot, rotation, translation, integrator=integrator, throw=False
+            robot_file.robot, rotation, translation, integrator=integrator, throw=False, **loads
         )
     record = _solution_record(robot_file, rotation, translation, solution, backbone)
     record["steps_per_section"] = integrator.steps
+    record.update(_load_record(loads, solution))
     if as_json:
         _echo_json(record)
     else:
@@ -377,9 +438,24 @@ def solve(robot_file, rotation_deg, translation_mm, steps, as_json, backbone, pl
     if plot:
         title = robot_file.name or pathlib.Path(robot_file.path).stem
         names = list(robot_file.tube_names)
-        _save_solution_picture(solution, names, title, plot)
+        _save_solution_picture(solution, names, title, plot, loads.get("tip_force"))
         if not as_json:
             click.echo(f"picture saved to {plot}")
+
+
+def _load_record(loads: dict, solution) -> dict:
+    """The loads given and what the base must react, for the JSON and the table."""
+    if not loads:
+        return {}
+    record = {
+        "tip_force_N": loads.get("tip_force", np.zeros(3)),
+        "tip_moment_Nm": loads.get("tip_moment", np.zeros(3)),
+        "gravity_m_s2": loads.get("gravity", np.zeros(3)),
+        "base_force_N": np.asarray(solution.base_force),
+        "base_moment_Nm": np.asarray(solution.base_moment),
+        "work_J": float(np.asarray(solution.work)),
+    }
+    return _jsonable(record)
 
 
 def _fields(obj) -> dict:
@@ -425,7 +501,10 @@ def _fields(obj) -> dict:
     show_default=True,
     help="With --plot: a 3D scatter or a 2D density (x-z plane).",
 )
-def workspace(robot_file, samples, out, seed, method, plot, kind):
+@_load_options
+def workspace(
+    robot_file, samples, out, seed, method, plot, kind, tip_force_n, tip_moment_nm, gravity
+):
     """Sample the workspace of the robot in ROBOT.toml.
 
     Draws SAMPLES actuations within the translation constraints, solves them in batches
@@ -437,8 +516,11 @@ def workspace(robot_file, samples, out, seed, method, plot, kind):
     if not hasattr(cj, "workspace"):
         raise click.ClickException("this version of cannula_jax has no cj.workspace yet.")
     robot_file = _load(robot_file)
+    loads = _loads(robot_file, tip_force_n, tip_moment_nm, gravity)
     with _user_errors("workspace"), _quiet_stability_warning():
-        result = cj.workspace(robot_file.robot, samples, seed=seed, method=method, progress=True)
+        result = cj.workspace(
+            robot_file.robot, samples, seed=seed, method=method, progress=True, **loads
+        )
     arrays = _fields(result)
     arrays["tube_names"] = np.asarray(robot_file.tube_names)
     np.savez(out, **arrays)
@@ -495,7 +577,18 @@ def workspace(robot_file, samples, out, seed, method, plot, kind):
     type=click.Path(dir_okay=False, writable=True),
     help="Save a picture of the final shape (PNG).",
 )
-def ik(robot_file, target_mm, from_file, tolerance_mm, as_json, plot):
+@_load_options
+def ik(
+    robot_file,
+    target_mm,
+    from_file,
+    tolerance_mm,
+    as_json,
+    plot,
+    tip_force_n,
+    tip_moment_nm,
+    gravity,
+):
     """Find an actuation that puts the tip of the robot in ROBOT.toml at a target.
 
     Damped least squares on the tip Jacobian, within the translation constraints, on
@@ -511,11 +604,16 @@ def ik(robot_file, target_mm, from_file, tolerance_mm, as_json, plot):
             f"expected 3 numbers X,Y,Z; got {len(target_mm)}.", param_hint="--target-mm"
         )
     robot_file = _load(robot_file)
+    loads = _loads(robot_file, tip_force_n, tip_moment_nm, gravity)
     target = 1e-3 * np.asarray(target_mm)
     start = (robot_file.rotation, robot_file.translation) if from_file else None
     with _user_errors("inverse kinematics"), _quiet_stability_warning():
         result = cj.inverse_kinematics(
-            robot_file.robot, target, initial_actuation=start, tolerance=1e-3 * tolerance_mm
+            robot_file.robot,
+            target,
+            initial_actuation=start,
+            tolerance=1e-3 * tolerance_mm,
+            **loads,
         )
     record = _ik_record(robot_file, target, result)
     if as_json:
@@ -536,9 +634,12 @@ def ik(robot_file, target_mm, from_file, tolerance_mm, as_json, plot):
                 initial_guess=solution,
                 integrator=_integrator(robot, STEPS),
                 throw=False,
+                **loads,
             )
         picture = fine if bool(np.asarray(fine.converged)) else solution
-        _save_solution_picture(picture, list(robot_file.tube_names), title, plot)
+        _save_solution_picture(
+            picture, list(robot_file.tube_names), title, plot, loads.get("tip_force")
+        )
         if not as_json:
             click.echo(f"picture saved to {plot}")
     if not record["success"]:
@@ -604,7 +705,20 @@ def _print_ik(record: dict) -> None:
     type=click.Path(dir_okay=False, writable=True),
     help="Save the S-curve (tip angle against base angle) to this PNG file.",
 )
-def sweep(robot_file, tube, from_deg, to_deg, points, back, as_json, plot):
+@_load_options
+def sweep(
+    robot_file,
+    tube,
+    from_deg,
+    to_deg,
+    points,
+    back,
+    as_json,
+    plot,
+    tip_force_n,
+    tip_moment_nm,
+    gravity,
+):
     """Rotate one tube of the robot in ROBOT.toml along a path and report snaps.
 
     The rotated tube's angle goes from its [actuation] rotation + FROM to + TO in POINTS
@@ -629,6 +743,7 @@ def sweep(robot_file, tube, from_deg, to_deg, points, back, as_json, plot):
     j = tube - 1
     reference = 0 if j != 0 else min(1, n - 1)
     rotation, translation = _actuation(robot_file, None, None)
+    loads = _loads(robot_file, tip_force_n, tip_moment_nm, gravity)
     angles = np.deg2rad(np.linspace(from_deg, to_deg, points))
     path = np.repeat(rotation[None], points, axis=0)
     path[:, j] = rotation[j] + angles
@@ -636,7 +751,7 @@ def sweep(robot_file, tube, from_deg, to_deg, points, back, as_json, plot):
     results = {}
     with _user_errors("invalid sweep"), _quiet_stability_warning():
         for name, rotations in directions:
-            results[name] = sweep_(robot, rotations, translation)
+            results[name] = sweep_(robot, rotations, translation, **loads)
     record = {"robot": robot_file.name, "rotated_tube": robot_file.tube_names[j]}
     for name, result in results.items():
         deg = np.rad2deg(np.asarray(result.rotation)[:, j] - rotation[j])
