@@ -29,6 +29,7 @@ CANNULA = [str(SCRIPT)] if SCRIPT.exists() else [sys.executable, "-m", "cannula_
 TIMEOUT_S = 900
 
 SOLVE_ROTATION_DEG = (30.0, -20.0, 10.0)
+SOLVE_TIP_FORCE_N = (0.0, 0.05, -0.02)
 # A reachable target: the published tip of the test robot at its reference actuation.
 IK_TARGET_MM = (0.0, -55.709, 103.004)
 
@@ -48,6 +49,17 @@ def runs(tmp_path_factory):
             str(out / "solve.png"),
         ],
     }
+    commands["solve_loaded"] = [
+        "solve",
+        str(EXAMPLES / "test_robot.toml"),
+        "--rotation-deg",
+        ",".join(str(a) for a in SOLVE_ROTATION_DEG),
+        "--tip-force-n",
+        ",".join(str(f) for f in SOLVE_TIP_FORCE_N),
+        "--json",
+        "--plot",
+        str(out / "solve_loaded.png"),
+    ]
     if hasattr(cj, "workspace"):
         commands["workspace"] = [
             "workspace",
@@ -145,6 +157,25 @@ def test_solve_json_matches_the_python_api(runs, test_robot):
         "tip vs default (mm)", record["tip_position_mm"], 1e3 * default.tip_position, atol=1e-3
     )
     assert_png(runs.out / "solve.png")
+
+
+def test_solve_with_a_tip_force_matches_the_python_api(runs, test_robot):
+    stdout, _ = ok(runs("solve_loaded"))
+    record = json.loads(stdout)
+    force = np.asarray(SOLVE_TIP_FORCE_N)
+    integrator = cj.FixedSteps(steps=record["steps_per_section"])
+    sol = cj.solve(
+        test_robot,
+        np.deg2rad(SOLVE_ROTATION_DEG),
+        cj.examples.TEST_ROBOT_TRANSLATION,
+        tip_force=force,
+        integrator=integrator,
+    )
+    assert_close("tip_position_mm", record["tip_position_mm"], 1e3 * sol.tip_position, atol=1e-9)
+    assert_close("tip_force_N", record["tip_force_N"], force, atol=0)
+    # Without weight, the base reacts exactly the tip force.
+    assert_close("base_force_N", record["base_force_N"], force, atol=1e-15)
+    assert_png(runs.out / "solve_loaded.png")
 
 
 def test_workspace_npz_matches_the_python_api(runs, test_robot):

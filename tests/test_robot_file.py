@@ -231,3 +231,42 @@ def test_actuation_problems(tmp_path):
 def test_no_tubes(tmp_path):
     message, _ = problems_of(write(tmp_path, 'name = "nothing"\n'))
     assert "at least one `[[tube]]` table" in message
+
+
+def test_load_table_and_densities(tmp_path):
+    density = "density_kg_m3 = 6450\n"
+    text = two_tubes(extra_inner=density, extra=density) + textwrap.dedent(
+        """
+        [load]
+        tip_force_n = [0.0, 0.05, -0.01]
+        tip_moment_nm = [0.0, 0.0, 0.001]
+        gravity_m_s2 = [0.0, -9.81, 0.0]
+        """
+    )
+    robot_file = cj.load_robot(write(tmp_path, text))
+    assert_close("tip_force", robot_file.tip_force, [0.0, 0.05, -0.01], atol=0)
+    assert_close("tip_moment", robot_file.tip_moment, [0.0, 0.0, 0.001], atol=0)
+    assert_close("gravity", robot_file.gravity, [0.0, -9.81, 0.0], atol=0)
+    assert set(robot_file.loads) == {"tip_force", "tip_moment", "gravity"}
+    for tube in robot_file.robot.tubes:
+        assert_close("density", tube.density, 6450.0, atol=0)
+    # No [load]: no loads, densities optional.
+    plain = cj.load_robot(write(tmp_path, two_tubes(), name="plain.toml"))
+    assert plain.loads == {} and plain.robot.tubes[0].density is None
+
+
+def test_gravity_needs_every_density(tmp_path):
+    text = two_tubes(extra_inner="density_kg_m3 = 6450\n") + textwrap.dedent(
+        """
+        [load]
+        gravity_m_s2 = [0, -9.81, 0]
+        tip_forse_n = [0, 0, 0]
+        """
+    )
+    message, problems = problems_of(write(tmp_path, text))
+    assert any('tube 2 ("outer")' in p and "density_kg_m3" in p for p in problems), message
+    assert any("did you mean `tip_force_n`" in p for p in problems), message
+    # The same from Python: a ValueError naming the tube.
+    robot = cj.load_robot(write(tmp_path, two_tubes(), name="no_density.toml")).robot
+    with pytest.raises(ValueError, match="tube 1, tube 2 have none"):
+        cj.solve(robot, np.zeros(2), np.array([-0.05, 0.0]), gravity=np.array([0, -9.81, 0]))
