@@ -8,6 +8,7 @@ translations. Units are SI; tubes are listed innermost first.
 
 from . import examples as examples
 from ._batched import BatchSolution as BatchSolution, solve_batch as solve_batch
+from ._cache import enable_compilation_cache as enable_compilation_cache
 from ._equilibria import (
     SnapCheck as SnapCheck,
     equilibria as equilibria,

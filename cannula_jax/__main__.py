@@ -8,4 +8,5 @@ import sys
 from ._cli import main
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:] or ["demo", "--no-plot"]))
+    # With arguments, exactly the console script (click reads them from sys.argv).
+    sys.exit(main() if sys.argv[1:] else main(["demo", "--no-plot"]))

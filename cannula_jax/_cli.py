@@ -7,6 +7,10 @@ User errors end with a message and a non-zero exit status, never a traceback:
 - 1: a bad robot file or an actuation that breaks a constraint (`click.ClickException`);
 - 2: a malformed command line (click's usage errors);
 - 3: the solver found no equilibrium (`solve`), or the target was not reached (`ik`).
+
+It turns on the compilation cache (`cannula_jax._cache`: JAX's persistent cache, and the
+`solve` program exported once per robot structure), so a second call skips tracing and
+compiling; `--no-cache` or `CANNULA_JAX_CACHE=0` turns it off.
 """
 
 import contextlib
@@ -14,6 +18,7 @@ import dataclasses
 import json
 import math
 import pathlib
+import sys
 import warnings
 
 import click
@@ -228,6 +233,85 @@ def _integrator(robot, steps: int):
     return FixedSteps(steps=max(FixedSteps().for_robot(robot).steps, steps))
 
 
+# The fields of a Solution that the CLI reads (record, table, pictures).
+_SOLVE_FIELDS = (
+    "converged",
+    "num_steps",
+    "tip_position",
+    "tip_rotation",
+    "base_torque",
+    "energy",
+    "stable",
+    "stability_margin",
+    "s",
+    "position",
+    "twist",
+    "present",
+)
+
+
+class _Solved:
+    """The fields of a Solution that the CLI reads, as computed by a cached program."""
+
+    def __init__(self, arrays: dict):
+        import jax
+
+        from ._solution import RESULTS
+
+        arrays = {k: np.asarray(v) for k, v in arrays.items()}
+        # `result` comes back as the code of its RESULTS item: rebuild the item.
+        item = jax.tree.structure(RESULTS.successful)
+        self.result = item.unflatten([arrays.pop("result")])
+        self.__dict__.update(arrays)
+
+    @property
+    def message(self) -> str:
+        from ._solution import RESULTS
+
+        return RESULTS[self.result]
+
+
+def _cli_solve(robot, rotation, translation, integrator, cache):
+    """`solve(robot, rotation, translation, integrator=integrator, throw=False)` for the CLI.
+
+    With the cache on (`cache` is its folder), through a program that `jax.export` traced
+    once for this robot structure and these options and stored there: a second process
+    deserialises it instead of tracing `solve` (and the XLA cache supplies the compiled
+    executable). The program returns the fields the CLI reads (`_SOLVE_FIELDS`, where the
+    Solution has them). If anything about it fails, the ordinary solve runs.
+    """
+    from ._solve import solve
+
+    rotation = np.asarray(rotation, dtype=float)
+    translation = np.asarray(translation, dtype=float)
+    if cache is not None:
+        import equinox as eqx
+        import jax
+
+        from ._cache import call_exported
+
+        dynamic, static = eqx.partition(robot, eqx.is_array)
+        leaves, treedef = jax.tree.flatten(dynamic)
+
+        def fields(leaves, rotation, translation):
+            robot = eqx.combine(jax.tree.unflatten(treedef, leaves), static)
+            solution = solve(robot, rotation, translation, integrator=integrator, throw=False)
+            out = {k: getattr(solution, k) for k in _SOLVE_FIELDS if hasattr(solution, k)}
+            out["result"] = jax.tree.leaves(solution.result)[0]
+            return out
+
+        arrays = call_exported(
+            fields,
+            (tuple(leaves), rotation, translation),
+            name="cli-solve",
+            static=(static, str(treedef), integrator, _SOLVE_FIELDS),
+            root=cache,
+        )
+        if arrays is not None:
+            return _Solved(arrays)
+    return solve(robot, rotation, translation, integrator=integrator, throw=False)
+
+
 def _save_solution_picture(solution, names, title, path) -> None:
     _use_agg()
     import matplotlib.pyplot as plt
@@ -253,7 +337,13 @@ def _echo_json(record) -> None:
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="cannula_jax", prog_name="cannula")
-def cli():
+@click.option(
+    "--no-cache",
+    is_flag=True,
+    help="Do not use the compilation cache (neither read nor write it).",
+)
+@click.pass_context
+def cli(ctx, no_cache):
     """Equilibrium shapes of concentric-tube robots (cannula_jax).
 
     Describe a robot in a TOML file (see examples/*.toml and the README's "Robot files"),
@@ -265,8 +355,17 @@ def cli():
     cannula solve ROBOT.toml --plot s.png    shape, tip and torques of your robot
     cannula workspace ROBOT.toml --samples 2000 --out ws.npz --plot ws.png
     cannula ik ROBOT.toml --target-mm 10,-40,120
+
+    Compiled programs are cached in ~/.cache/cannula_jax (CANNULA_JAX_CACHE_DIR moves it,
+    CANNULA_JAX_CACHE=0 or --no-cache turns it off), so a second call starts in seconds.
     """
     _enable_x64()
+    cache = None
+    if not no_cache:
+        from ._cache import enable_compilation_cache
+
+        cache = enable_compilation_cache()
+    ctx.obj = {"cache": cache}
 
 
 @cli.command(short_help="The paper's Fig. 3 case: tip, base torques and a picture.")
@@ -291,8 +390,12 @@ def demo(plot, no_plot):
 
     robot = examples.paper_robot()
     rotation = np.asarray(examples.PAPER_FIG3_ROTATION)
+    integrator = _integrator(robot, STEPS)
+    cache = click.get_current_context().obj["cache"]
     with _quiet_stability_warning():
-        solution = solve(robot, rotation, integrator=_integrator(robot, STEPS))
+        solution = _cli_solve(robot, rotation, np.zeros(robot.num_tubes), integrator, cache)
+        if not bool(solution.converged):  # raise the solver's own error
+            solution = solve(robot, rotation, integrator=integrator)
     click.echo("Rucker & Webster (2009), Fig. 3: three quarter-circle tubes at 90, 60, -45 deg")
     click.echo(f"converged ({int(np.asarray(solution.num_steps))} Newton steps)")
     tip = 1e3 * np.asarray(solution.tip_position)
@@ -355,15 +458,12 @@ def solve(robot_file, rotation_deg, translation_mm, steps, as_json, backbone, pl
     Exit status: 0 when an equilibrium was found, 1 for an invalid file or actuation,
     2 for a malformed command line, 3 when the solver found no equilibrium.
     """
-    from ._solve import solve as solve_
-
     robot_file = _load(robot_file)
     rotation, translation = _actuation(robot_file, rotation_deg, translation_mm)
+    cache = click.get_current_context().obj["cache"]
     with _user_errors("invalid actuation"), _quiet_stability_warning():
         integrator = _integrator(robot_file.robot, steps)
-        solution = solve_(
-            robot_file.robot, rotation, translation, integrator=integrator, throw=False
-        )
+        solution = _cli_solve(robot_file.robot, rotation, translation, integrator, cache)
     record = _solution_record(robot_file, rotation, translation, solution, backbone)
     record["steps_per_section"] = integrator.steps
     if as_json:
@@ -673,5 +773,35 @@ def sweep(robot_file, tube, from_deg, to_deg, points, back, as_json, plot):
 
 
 def main(argv=None):
-    """Entry point of the `cannula` console script (and `python -m cannula_jax`)."""
-    return cli.main(args=argv, prog_name="cannula")
+    """Entry point of the `cannula` console script (and `python -m cannula_jax`).
+
+    Run as the console script (`argv` None), it leaves with `os._exit` once its output is
+    flushed: tearing down the interpreter with XLA's compiled programs loaded takes
+    0.4-0.7 s on a 2-core machine, a sixth of a second `cannula solve`, and the command
+    has nothing left to clean up (its files are closed, JAX's cache is written as it
+    compiles).
+    """
+    if argv is not None:
+        return cli.main(args=argv, prog_name="cannula")
+    try:
+        cli.main(prog_name="cannula")
+        status = 0
+    except SystemExit as leaving:
+        code = leaving.code
+        if code is None or isinstance(code, int):
+            status = code or 0
+        else:  # sys.exit("message") prints the message and exits with 1
+            print(code, file=sys.stderr)
+            status = 1
+    _leave(status)
+
+
+def _leave(status: int) -> None:
+    import logging
+    import os
+
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    logging.shutdown()
+    os._exit(status)

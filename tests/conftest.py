@@ -1,21 +1,33 @@
-import jax
-import pytest
+import os
+import pathlib
+
+# Compiled programs are kept between runs under the repository's .pytest_cache (gitignored),
+# and the subprocesses that tests start (the CLI, notebook kernels) inherit the folder
+# through the environment. CANNULA_JAX_CACHE_DIR set by the user wins; CANNULA_JAX_CACHE=0
+# turns the cache off.
+os.environ.setdefault(
+    "CANNULA_JAX_CACHE_DIR",
+    str(pathlib.Path(__file__).parent.parent / ".pytest_cache" / "cannula_jax"),
+)
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 # Tests run in float64 with strict rank promotion; the library itself never changes
 # global configuration.
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
+import cannula_jax as cj  # noqa: E402
+
+cj.enable_compilation_cache()
+
 
 @pytest.fixture(scope="session")
 def paper_robot():
-    import cannula_jax as cj
-
     return cj.examples.paper_robot()
 
 
 @pytest.fixture(scope="session")
 def test_robot():
-    import cannula_jax as cj
-
     return cj.examples.three_tube_test_robot()

@@ -1,0 +1,193 @@
+r"""Compile once per machine: JAX's persistent compilation cache, and exported programs.
+
+Two layers, both under one folder (default `$XDG_CACHE_HOME/cannula_jax`, else
+`~/.cache/cannula_jax`; `CANNULA_JAX_CACHE_DIR` moves it, `CANNULA_JAX_CACHE=0` turns both
+off):
+
+- `jax/`: JAX's persistent compilation cache ([`enable_compilation_cache`][]). It removes
+  XLA's compilation from a second process, not the Python tracing and lowering of the
+  equinox/diffrax program, which is most of what is left of a second `cannula solve`.
+- `exported/`: whole programs traced and lowered once with `jax.export` and serialised
+  (`call_exported`, used by the `cannula` command). A second process deserialises the
+  StableHLO instead of tracing, and the XLA cache then supplies the compiled executable.
+  A program's file name is a hash of everything it was traced from: the name the caller
+  gives it, what it closes over, the structure, shapes and dtypes of its arguments, the
+  JAX configuration that shapes tracing, the versions of the JAX stack, and the contents
+  of every source file of this package, so an edited or upgraded package never runs a
+  stale program. Any failure (no `flatbuffers` to serialise with, an unreadable file, a
+  program that cannot be exported) falls back to the ordinary path without a word.
+
+Both caches are trusted code, as JAX's documentation warns for its own: do not point them
+at a folder that others can write to.
+"""
+
+import contextlib
+import hashlib
+import importlib.util
+import os
+import pathlib
+import sys
+import tempfile
+
+#: Environment variable: `0` (or `false`, `no`, `off`) turns the caches off.
+ENV_SWITCH = "CANNULA_JAX_CACHE"
+#: Environment variable: the cache folder (`jax/` and `exported/` go inside it).
+ENV_DIR = "CANNULA_JAX_CACHE_DIR"
+_OFF = ("0", "false", "no", "off")
+
+
+def default_cache_dir() -> pathlib.Path:
+    """`$CANNULA_JAX_CACHE_DIR`, else `$XDG_CACHE_HOME/cannula_jax`, else `~/.cache/cannula_jax`."""
+    if os.environ.get(ENV_DIR):
+        return pathlib.Path(os.environ[ENV_DIR]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or pathlib.Path.home() / ".cache"
+    return pathlib.Path(base).expanduser() / "cannula_jax"
+
+
+def cache_disabled() -> bool:
+    """Whether `CANNULA_JAX_CACHE` says the caches are off."""
+    return os.environ.get(ENV_SWITCH, "").strip().lower() in _OFF
+
+
+def enable_compilation_cache(path=None) -> pathlib.Path | None:
+    r"""Turn on JAX's persistent compilation cache, so that a program compiles once per machine.
+
+    This changes JAX's global configuration, which the library never does by itself: the
+    `cannula` command, the notebooks and the tests call it; call it yourself at the top of
+    a script, before the first compilation (a later call applies to later compilations).
+
+    **Arguments:**
+
+    - `path`: the cache folder. Default `$CANNULA_JAX_CACHE_DIR`, else
+      `$XDG_CACHE_HOME/cannula_jax`, else `~/.cache/cannula_jax`. JAX's compiled programs
+      go to its `jax/` subfolder (the `cannula` command also keeps programs it exported
+      in `exported/`).
+
+    It sets `jax_compilation_cache_dir` to `path/jax`, and
+    `jax_persistent_cache_min_compile_time_secs = 0` and
+    `jax_persistent_cache_min_entry_size_bytes = -1` so that every program is kept, however
+    quick to compile (the many small ones add up). With `CANNULA_JAX_CACHE=0` in the
+    environment it does nothing and returns None. Delete the folder to empty the cache.
+
+    **Returns:** the cache folder, or None when the cache is turned off.
+    """
+    if cache_disabled():
+        return None
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache
+
+    root = pathlib.Path(path).expanduser() if path is not None else default_cache_dir()
+    directory = str(root / "jax")
+    if jax.config.jax_compilation_cache_dir != directory:
+        jax.config.update("jax_compilation_cache_dir", directory)
+        # JAX opens its cache at the first compilation; forget one opened elsewhere.
+        compilation_cache.reset_cache()
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    return root
+
+
+# --------------------------------------------------------------------------------------
+# Exported programs
+
+_SOURCE_HASH: str | None = None
+# What shapes tracing besides the arguments (jax.config names).
+_TRACE_CONFIG = (
+    "jax_enable_x64",
+    "jax_numpy_rank_promotion",
+    "jax_numpy_dtype_promotion",
+    "jax_default_matmul_precision",
+)
+_STACK = ("jax", "jaxlib", "equinox", "diffrax", "optimistix", "lineax", "numpy")
+
+
+def source_hash() -> str:
+    """SHA-256 of every `.py` file of this package (names and contents)."""
+    global _SOURCE_HASH
+    if _SOURCE_HASH is None:
+        package = pathlib.Path(__file__).parent
+        digest = hashlib.sha256()
+        for file in sorted(package.rglob("*.py")):
+            digest.update(str(file.relative_to(package)).encode())
+            digest.update(file.read_bytes())
+        _SOURCE_HASH = digest.hexdigest()
+    return _SOURCE_HASH
+
+
+def _versions() -> list:
+    out = []
+    for name in _STACK:
+        module = sys.modules.get(name)
+        if module is None and name == "jaxlib":
+            import jaxlib as module
+        out.append((name, getattr(module, "__version__", None)))
+    return out
+
+
+def program_key(name: str, static, args) -> str:
+    """The hash that names an exported program (see the module docstring)."""
+    import jax
+    import numpy as np
+
+    leaves, treedef = jax.tree.flatten(args)
+    parts = [
+        name,
+        repr(static),
+        str(treedef),
+        [(tuple(np.shape(x)), str(np.result_type(x))) for x in leaves],
+        [(option, str(getattr(jax.config, option, None))) for option in _TRACE_CONFIG],
+        jax.default_backend(),
+        _versions(),
+        source_hash(),
+    ]
+    return hashlib.sha256(repr(parts).encode()).hexdigest()[:40]
+
+
+def _write_atomically(path: pathlib.Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, temporary = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as file:
+            file.write(data)
+        os.replace(temporary, path)  # readers see the old file or the whole new one
+    except BaseException:
+        pathlib.Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def call_exported(fn, args, *, name: str, static, root):
+    """`fn(*args)` through a program exported once per machine; None if that is not possible.
+
+    **Arguments:**
+
+    - `fn`: a function of arrays (`args`, a tuple of pytrees of arrays) returning a pytree of
+      dicts, lists and tuples of arrays. It is traced only when no program is stored yet.
+    - `name`: names the function (part of the key).
+    - `static`: whatever `fn` closes over that shapes its program; its `repr` is part of
+      the key, so it must show every value (equinox Modules and plain data do).
+    - `root`: the cache folder (what [`enable_compilation_cache`][] returned); None: off.
+
+    **Returns:** `fn(*args)` as computed by the stored program (exported and stored
+    first if there was none), or None if the cache is off or anything failed; the caller
+    then computes `fn(*args)` the ordinary way.
+    """
+    if root is None or cache_disabled() or importlib.util.find_spec("flatbuffers") is None:
+        return None  # (jax.export serialises with flatbuffers)
+    try:
+        import jax
+
+        key = program_key(name, static, args)
+        path = pathlib.Path(root) / "exported" / f"{name}-{key}.jaxexport"
+        exported = None
+        if path.exists():
+            try:
+                exported = jax.export.deserialize(bytearray(path.read_bytes()))
+            except Exception:
+                path.unlink(missing_ok=True)  # unreadable: export it again below
+        if exported is None:
+            exported = jax.export.export(jax.jit(fn))(*args)
+            with contextlib.suppress(Exception):  # (a read-only cache still computes)
+                _write_atomically(path, bytes(exported.serialize()))
+        return jax.jit(exported.call)(*args)
+    except Exception:
+        return None
