@@ -124,6 +124,12 @@ def _versions() -> list:
     return out
 
 
+def _dtype(x):
+    import numpy as np
+
+    return x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype
+
+
 def program_key(name: str, static, args) -> str:
     """The hash that names an exported program (see the module docstring)."""
     import jax
@@ -134,7 +140,7 @@ def program_key(name: str, static, args) -> str:
         name,
         repr(static),
         str(treedef),
-        [(tuple(np.shape(x)), str(np.result_type(x))) for x in leaves],
+        [(tuple(np.shape(x)), str(_dtype(x))) for x in leaves],
         [(option, str(getattr(jax.config, option, None))) for option in _TRACE_CONFIG],
         jax.default_backend(),
         _versions(),

@@ -6,7 +6,9 @@ once (module fixture), so their compilations overlap on a multi-core machine, an
 test waits for its own.
 """
 
+import importlib.util
 import json
+import os
 import pathlib
 import re
 import subprocess
@@ -90,6 +92,7 @@ def runs(tmp_path_factory):
         return finished[name]
 
     result.out = out
+    result.commands = commands
     yield result
     for name, process in processes.items():
         if name not in finished:  # a test was deselected or failed early
@@ -145,6 +148,24 @@ def test_solve_json_matches_the_python_api(runs, test_robot):
         "tip vs default (mm)", record["tip_position_mm"], 1e3 * default.tip_position, atol=1e-3
     )
     assert_png(runs.out / "solve.png")
+
+
+def test_second_solve_gives_the_same_json_from_the_cache(runs):
+    # The fixture's call stored the exported program (tests/conftest.py points the cache at
+    # .pytest_cache); this one runs it, and prints exactly the same record.
+    first = json.loads(ok(runs("solve"))[0])
+    run = subprocess.run(
+        CANNULA + runs.commands["solve"],
+        cwd=runs.out,
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT_S,
+    )
+    second = json.loads(ok((run.returncode, run.stdout, run.stderr))[0])
+    assert second == first
+    cache = os.environ.get("CANNULA_JAX_CACHE_DIR")
+    if cache and importlib.util.find_spec("flatbuffers") is not None:
+        assert list((pathlib.Path(cache) / "exported").glob("cli-solve-*.jaxexport"))
 
 
 def test_workspace_npz_matches_the_python_api(runs, test_robot):
