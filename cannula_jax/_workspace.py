@@ -4,18 +4,21 @@ The actuations come from [`sample_actuations`][] (quasi-random, uniform over the
 set). They are solved `chunk_size` at a time by [`solve_batch`][] (the structure-of-arrays
 Newton pass with `solve` as the fallback, same equilibria as `vmap(solve)`), whose outputs
 are tip quantities only, so memory stays bounded by one chunk whatever `n_samples` is.
-With an integrator other than [`FixedSteps`][], solve options that `solve_batch` does not
-take, or several processes, each chunk is one compiled `vmap(solve)` instead.
+With an integrator other than [`FixedSteps`][] or solve options that `solve_batch` does
+not take, each chunk is one compiled `vmap(solve)` instead.
 
 **Devices.** In one process, [`solve_batch`][] splits each chunk over `devices` with
 `jax.shard_map` (each device runs its own Newton lanes on its slice; nothing is
 communicated). Across processes, after `jax.distributed.initialize()` on every process,
-`devices=jax.devices()` is the global device list and each chunk is one compiled
-`vmap(solve)` laid out with `jax.sharding.NamedSharding(mesh, PartitionSpec("batch"))` on
-an `AxisType.Auto` mesh (explicit axes are not supported inside lineax's linear solves) and
-partitioned by XLA: every process builds the same (deterministic) chunk, contributes the
-rows of its own devices (`jax.make_array_from_callback`) and receives the whole result
-(`multihost_utils.process_allgather`).
+`devices=jax.devices()` is the global device list; every process draws the same
+(deterministic) samples, solves its own block of them (blocks in proportion to its
+devices) with [`solve_batch`][] on its devices, `chunk_size` at a time, and receives every
+block (`multihost_utils.process_allgather`): the result is the single-process one, element
+for element (`tests/test_distributed.py`: two processes on one host). The `vmap(solve)`
+path instead lays each chunk out with `jax.sharding.NamedSharding(mesh,
+PartitionSpec("batch"))` on an `AxisType.Auto` mesh (explicit axes are not supported
+inside lineax's linear solves), partitioned by XLA: every process contributes the rows of
+its own devices (`jax.make_array_from_callback`) and receives the whole result.
 """
 
 import equinox as eqx
@@ -109,6 +112,16 @@ def _put(array: np.ndarray, sharding: NamedSharding):
     return jax.make_array_from_callback(array.shape, sharding, lambda index: array[index])
 
 
+def _in_step() -> None:
+    # The CPU collectives (gloo) connect the processes at their first collective and give
+    # up if a peer is more than 30 s late, which one that compiles while the others load
+    # the same program from the cache easily is. Connect here, while the processes are in
+    # step (they entered the same call); once connected, they wait for each other.
+    from jax.experimental import multihost_utils
+
+    multihost_utils.sync_global_devices("cannula_jax.solve_many")
+
+
 def _fetch(tree):
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
@@ -149,19 +162,21 @@ def solve_many(
     devices = list(jax.devices() if devices is None else devices)
     if not devices:
         raise ValueError("solve_many: `devices` is empty.")
+    if jax.process_count() > 1:
+        _in_step()
     if isinstance(integrator, FixedSteps) and set(solve_options) <= _BATCH_OPTIONS:
-        if jax.process_count() == 1:
-            return _solve_many_batched(
-                robot,
-                rotation,
-                translation,
-                chunk_size,
-                progress,
-                devices,
-                integrator,
-                max_steps,
-                solve_options,
-            )
+        solve_rows = _solve_many_batched if jax.process_count() == 1 else _solve_many_processes
+        return solve_rows(
+            robot,
+            rotation,
+            translation,
+            chunk_size,
+            progress,
+            devices,
+            integrator,
+            max_steps,
+            solve_options,
+        )
     per_device = max(1, -(-int(chunk_size) // len(devices)))
     chunk = per_device * len(devices)
     sharding = NamedSharding(_mesh(devices), PartitionSpec("batch"))
@@ -216,6 +231,54 @@ def _solve_many_batched(
     return {k: np.asarray(v) for k, v in _tip_quantities(out).items()}
 
 
+def _solve_many_processes(
+    robot, rotation, translation, chunk_size, progress, devices, integrator, max_steps, options
+) -> dict:
+    # Several processes: each solves its block of the rows with solve_batch on its own
+    # devices among `devices` (blocks in proportion to their number), exactly as one
+    # process would solve them, and every process receives every block. So the result is
+    # the single-process one, element for element (tested in tests/test_distributed.py).
+    from jax.experimental import multihost_utils
+
+    me, processes = jax.process_index(), jax.process_count()
+    owned = np.bincount([d.process_index for d in devices], minlength=processes)
+    if not owned.all():
+        raise ValueError(
+            "solve_many: with several processes every process must own some of `devices` "
+            f"(devices per process: {owned.tolist()}); the default jax.devices() does."
+        )
+    local = [d for d in devices if d.process_index == me]
+    total = rotation.shape[0]
+    if total == 0:
+        return _solve_many_batched(
+            robot, rotation, translation, chunk_size, False, local, integrator, max_steps, options
+        )
+    bounds = np.concatenate([[0], np.cumsum(owned)]) * total // owned.sum()
+    lo, hi = int(bounds[me]), int(bounds[me + 1])
+    size = max(1, int(np.max(np.diff(bounds))))
+    # Every block padded to one size (repeating its first row, or row 0 for an empty
+    # block), as the gather wants the same shapes from every process.
+    rows = np.arange(lo, lo + size)
+    rows = np.where(rows < hi, rows, lo if hi > lo else 0)
+    out = _solve_many_batched(
+        robot,
+        rotation[rows],
+        translation[rows],
+        chunk_size,
+        progress and me == 0,
+        local,
+        integrator,
+        max_steps,
+        options,
+    )
+    gathered = multihost_utils.process_allgather(out, tiled=False)  # (processes, size, ...)
+    counts = np.diff(bounds)
+    return {
+        k: np.concatenate([np.asarray(v)[p, : counts[p]] for p in range(processes)])
+        for k, v in gathered.items()
+    }
+
+
 def workspace(
     robot: Robot,
     n_samples: int,
@@ -241,10 +304,11 @@ def workspace(
       `translation_limits`: how the actuations are drawn, see [`sample_actuations`][]
       (uniform over the valid actuations, quasi-random by default).
     - `chunk_size`: actuations solved per compiled call (rounded up to a multiple of the
-      number of devices); memory grows with it, not with `n_samples`.
-    - `progress`: show a tqdm progress bar.
+      number of devices), in each process; memory grows with it, not with `n_samples`.
+    - `progress`: show a tqdm progress bar (across processes: process 0's, for its block).
     - `devices`: the devices to shard each chunk over; default `jax.devices()` (all of
-      them; across hosts after `jax.distributed.initialize()`, see the README).
+      them; across hosts after `jax.distributed.initialize()`, see the README; every
+      process must own some of them).
     - `integrator`, `max_steps`, `**solve_options`: passed to [`solve`][] (e.g.
       `branch="nearest"` to skip the search for a stable branch).
 
