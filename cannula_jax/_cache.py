@@ -58,10 +58,10 @@ def enable_compilation_cache(path=None) -> pathlib.Path | None:
 
     **Arguments:**
 
-    - `path`: the cache folder. Default `$CANNULA_JAX_CACHE_DIR`, else
-      `$XDG_CACHE_HOME/cannula_jax`, else `~/.cache/cannula_jax`. JAX's compiled programs
-      go to its `jax/` subfolder (the `cannula` command also keeps programs it exported
-      in `exported/`).
+    - `path`: the cache folder (it wins over the environment). Default
+      `$CANNULA_JAX_CACHE_DIR`, else `$XDG_CACHE_HOME/cannula_jax`, else
+      `~/.cache/cannula_jax`. JAX's compiled programs go to its `jax/` subfolder (the
+      `cannula` command also keeps the programs it exported in `exported/`).
 
     It sets `jax_compilation_cache_dir` to `path/jax`, and
     `jax_persistent_cache_min_compile_time_secs = 0` and
