@@ -114,9 +114,9 @@ def _put(array: np.ndarray, sharding: NamedSharding):
 
 def _in_step() -> None:
     # The CPU collectives (gloo) connect the processes at their first collective and give
-    # up if a peer is more than 30 s late, which one that compiles while the others load
-    # the same program from the cache easily is. Connect here, while the processes are in
-    # step (they entered the same call); once connected, they wait for each other.
+    # up on a peer more than 30 s late; one that compiles while the others load the same
+    # program from the cache is easily that late. So connect here, while the processes are
+    # in step (they entered the same call); once connected, they wait for each other.
     from jax.experimental import multihost_utils
 
     multihost_utils.sync_global_devices("cannula_jax.solve_many")
