@@ -1,4 +1,14 @@
 import os
+import pathlib
+
+# Compiled programs are kept between runs under the repository's .pytest_cache (gitignored),
+# and the subprocesses that tests start (the CLI, notebook kernels) inherit the folder
+# through the environment. CANNULA_JAX_CACHE_DIR set by the user wins; CANNULA_JAX_CACHE=0
+# turns the cache off.
+os.environ.setdefault(
+    "CANNULA_JAX_CACHE_DIR",
+    str(pathlib.Path(__file__).parent.parent / ".pytest_cache" / "cannula_jax"),
+)
 
 # Tests time nothing, and most of their time is XLA compiling a few dozen programs: the
 # lowest backend optimisation level halves the compiles for ~30 % slower runs. Set before
@@ -16,16 +26,16 @@ import pytest  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
+import cannula_jax as cj  # noqa: E402
+
+cj.enable_compilation_cache()
+
 
 @pytest.fixture(scope="session")
 def paper_robot():
-    import cannula_jax as cj
-
     return cj.examples.paper_robot()
 
 
 @pytest.fixture(scope="session")
 def test_robot():
-    import cannula_jax as cj
-
     return cj.examples.three_tube_test_robot()
