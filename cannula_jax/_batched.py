@@ -28,17 +28,12 @@ import numpy as np
 from ._custom_types import Array, ArrayLike, Bool, Float, Int
 from ._guess import start_table
 from ._integrator import AbstractIntegrator, FixedSteps, static_substeps
-from ._loads import Loads, internal_force, make_loads
+from ._loads import Loads, make_loads
 from ._robot import Robot
 from ._search import lanes as run_lanes
-from ._shooting import bending_scale, conditions, shoot
+from ._shooting import shoot
 from ._solution import RESULTS
-from ._solve import (
-    PRIMARY_STARTS,
-    check_branch,
-    default_tolerance,
-    prepare,
-)
+from ._solve import PRIMARY_STARTS, check_branch, default_tolerance, outcome, prepare
 from ._vector_field import Field, rotation_z
 
 
@@ -87,8 +82,6 @@ class BatchSolution(eqx.Module):
 
 def _evaluate(field, rotation, x, secs, integrator, substeps, found, ok, rtol, atol, active):
     """Tip pose, energy, residual and the stability margin at the root `x` (one pass)."""
-    dtype = x.dtype
-    n = field.n
     shot = shoot(
         field,
         rotation,
@@ -103,44 +96,22 @@ def _evaluate(field, rotation, x, secs, integrator, substeps, found, ok, rtol, a
         differentiable=False,
     )
     end, margin = shot.end, shot.margin
-    actuation_ok, parameters_ok = ok
-    residual = conditions(field, end)
-    zeta = x[:n]
-    GJ = field.GJ
-    energy = end.energy + jnp.sum(0.5 * GJ * zeta**2 * (-field.translation))
-    work = end.work if end.work is not None else jnp.zeros((), dtype)
-    tip_rotation = end.frame @ rotation_z(end.twist[0])
-    tip_position = end.position
-    base_bending = bending_scale(field) * x[n:] if field.loaded else jnp.zeros(2, dtype)
-    base_moment = jnp.concatenate([base_bending, jnp.sum(GJ * zeta)[None]])
-    base_force = jnp.zeros(3, dtype)
-    if field.loaded:
-        beyond = (field.tips > 0).astype(dtype)
-        base_force = internal_force(field.loads, field.line_mass, field.tips, beyond, 0.0)
-    finite = jnp.all(jnp.isfinite(residual)) & jnp.all(jnp.isfinite(tip_position))
-    small = jnp.max(jnp.abs(residual)) <= 100 * (atol + rtol * jnp.max(jnp.abs(x)))
-    result = RESULTS.where(
-        found["converged"], RESULTS.successful, RESULTS.nonlinear_max_steps_reached
-    )
-    result = RESULTS.where(
-        (result == RESULTS.successful) & ~(finite & small), RESULTS.residual_too_large, result
-    )
-    result = RESULTS.where(actuation_ok, result, RESULTS.invalid_actuation)
-    result = RESULTS.where(parameters_ok, result, RESULTS.invalid_parameters)
-    converged = result == RESULTS.successful
+    out = outcome(field, x, end, found["converged"], *ok, rtol, atol)
+    converged = out["converged"]
     nan_unless = lambda v: jnp.where(converged, v, jnp.nan)  # noqa: E731
+    zeta = x[: field.n]
     return BatchSolution(
-        tip_position=nan_unless(tip_position),
-        tip_rotation=nan_unless(tip_rotation),
-        base_torque=nan_unless(GJ * zeta),
+        tip_position=nan_unless(end.position),
+        tip_rotation=nan_unless(end.frame @ rotation_z(end.twist[0])),
+        base_torque=nan_unless(field.GJ * zeta),
         base_twist_rate=nan_unless(zeta),
-        base_force=nan_unless(base_force),
-        base_moment=nan_unless(base_moment),
-        energy=nan_unless(energy),
-        work=nan_unless(work),
-        residual=jnp.where(actuation_ok & parameters_ok, residual, jnp.nan),
+        base_force=nan_unless(out["base_force"]),
+        base_moment=nan_unless(out["base_moment"]),
+        energy=nan_unless(out["energy"]),
+        work=nan_unless(out["work"]),
+        residual=jnp.where(ok[0] & ok[1], out["residual"], jnp.nan),
         converged=converged,
-        result=result,
+        result=out["result"],
         num_steps=found["count"],
         stable=converged & (margin > 0),
         stability_margin=nan_unless(margin),

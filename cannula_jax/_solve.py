@@ -21,6 +21,7 @@ from ._shooting import (
     conditions,
     shoot,
     stacked_sections,
+    total_energy,
 )
 from ._solution import RESULTS, ConvergenceError, Solution, UnstableEquilibriumWarning
 from ._vector_field import Field, rotation_z
@@ -191,29 +192,9 @@ def _solve_core(
     bending = ys.moment if ys.moment is not None else jnp.zeros((twist.shape[0], 2), dtype)
     local = jnp.concatenate([bending, jnp.sum(torque, axis=-1, keepdims=True)], axis=-1)
     moment = jnp.einsum("kij,kj->ki", frame, local)
-    scale = bending_scale(field)
-    base_bending = scale * x[n:] if field.loaded else jnp.zeros(2, dtype)
-    base_moment = jnp.concatenate([base_bending, jnp.sum(GJ * zeta)[None]])
-    base_force = jnp.zeros(3, dtype)
-    if field.loaded:
-        beyond = (field.tips > 0).astype(dtype)
-        base_force = internal_force(loads, field.line_mass, field.tips, beyond, 0.0)
     psi0 = base_twist(robot, rotation, translation, zeta)
-
-    residual = conditions(field, end)
-    transmission = jnp.sum(0.5 * GJ * zeta**2 * (-translation))
-    energy = end.energy + transmission
-    work = end.work if end.work is not None else jnp.zeros((), dtype)
-    finite = jnp.all(jnp.isfinite(residual)) & jnp.all(jnp.isfinite(end.position))
-    small = jnp.max(jnp.abs(residual)) <= 100 * (atol + rtol * jnp.max(jnp.abs(x)))
-    result = RESULTS.where(
-        found["converged"], RESULTS.successful, RESULTS.nonlinear_max_steps_reached
-    )
-    ok = result == RESULTS.successful
-    result = RESULTS.where(ok & ~(finite & small), RESULTS.residual_too_large, result)
-    result = RESULTS.where(actuation_ok, result, RESULTS.invalid_actuation)
-    result = RESULTS.where(parameters_ok, result, RESULTS.invalid_parameters)
-    converged = result == RESULTS.successful
+    out = outcome(field, x, end, found["converged"], actuation_ok, parameters_ok, rtol, atol)
+    base_moment, converged = out["base_moment"], out["converged"]
     nan_unless = lambda v: jnp.where(converged, v, jnp.nan)  # noqa: E731
     valid = actuation_ok & parameters_ok
     solution = Solution(
@@ -226,13 +207,13 @@ def _solve_core(
         present=s[:, None] <= tips[None, :],
         base_torque=nan_unless(GJ * zeta),
         base_twist_rate=nan_unless(zeta),
-        base_force=nan_unless(base_force),
+        base_force=nan_unless(out["base_force"]),
         base_moment=nan_unless(base_moment),
-        energy=nan_unless(energy),
-        work=nan_unless(work),
-        residual=jnp.where(valid, residual, jnp.nan),
+        energy=nan_unless(out["energy"]),
+        work=nan_unless(out["work"]),
+        residual=jnp.where(valid, out["residual"], jnp.nan),
         converged=converged,
-        result=result,
+        result=out["result"],
         num_steps=found["count"],
         stable=converged & (margin > 0),
         stability_margin=nan_unless(margin),
@@ -240,6 +221,40 @@ def _solve_core(
         error_estimate=nan_unless(error),
     )
     return solution, found["start"]
+
+
+def outcome(field, x, end, found, actuation_ok, parameters_ok, rtol, atol) -> dict:
+    r"""What every solve reports at its root `x` (state `end` at the tip): the result code,
+    the tip conditions, the elastic energy (with the transmissions), the work of the
+    forces, and the base reaction $n(0)$, $m(0) = (S x_{n+1}, S x_{n+2}, \sum_i G_iJ_i
+    \zeta_i)$ (world frame: $F(0) = I$)."""
+    dtype = x.dtype
+    n = field.n
+    zeta = x[:n]
+    residual = conditions(field, end)
+    elastic, work = total_energy(field, x, end)
+    base_bending = bending_scale(field) * x[n:] if field.loaded else jnp.zeros(2, dtype)
+    base_moment = jnp.concatenate([base_bending, jnp.sum(field.GJ * zeta)[None]])
+    base_force = jnp.zeros(3, dtype)
+    if field.loaded:
+        beyond = (field.tips > 0).astype(dtype)
+        base_force = internal_force(field.loads, field.line_mass, field.tips, beyond, 0.0)
+    finite = jnp.all(jnp.isfinite(residual)) & jnp.all(jnp.isfinite(end.position))
+    small = jnp.max(jnp.abs(residual)) <= 100 * (atol + rtol * jnp.max(jnp.abs(x)))
+    result = RESULTS.where(found, RESULTS.successful, RESULTS.nonlinear_max_steps_reached)
+    ok = result == RESULTS.successful
+    result = RESULTS.where(ok & ~(finite & small), RESULTS.residual_too_large, result)
+    result = RESULTS.where(actuation_ok, result, RESULTS.invalid_actuation)
+    result = RESULTS.where(parameters_ok, result, RESULTS.invalid_parameters)
+    return dict(
+        result=result,
+        converged=result == RESULTS.successful,
+        residual=residual,
+        energy=elastic,
+        work=work,
+        base_force=base_force,
+        base_moment=base_moment,
+    )
 
 
 def _error_estimate(field, rotation, x, secs, integrator, substeps, tip):
