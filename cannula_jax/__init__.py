@@ -15,6 +15,11 @@ from ._equilibria import (
     equilibria_batch as equilibria_batch,
     snap_free as snap_free,
 )
+from ._force import (
+    FORCE_RESULTS as FORCE_RESULTS,
+    ForceEstimate as ForceEstimate,
+    estimate_tip_force as estimate_tip_force,
+)
 from ._ik import (
     IK_RESULTS as IK_RESULTS,
     IKResult as IKResult,
