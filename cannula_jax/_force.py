@@ -185,21 +185,33 @@ class _Carry(eqx.Module):
 
 
 def _qr_step(A, b, damping):
-    """The damped least-squares step and the undamped Newton decrement."""
+    r"""The damped least-squares step $\arg\min \|A\delta + b\|^2 + \lambda
+    \|\mathrm{diag}(A^\top A)^{1/2}\delta\|^2$, by QR."""
     k = A.shape[1]
     scale = jnp.sqrt(jnp.sum(A**2, axis=0))
     A_damped = jnp.concatenate([A, jnp.diag(jnp.sqrt(damping) * scale)])
     b_damped = jnp.concatenate([b, jnp.zeros(k, b.dtype)])
     Q, R = jnp.linalg.qr(A_damped)
-    step = -jax.scipy.linalg.solve_triangular(R, Q.T @ b_damped, lower=False)
-    return step
+    return -jax.scipy.linalg.solve_triangular(R, Q.T @ b_damped, lower=False)
 
 
 def _decrement_and_covariance(A, b):
+    r"""The Newton decrement $\|Q^\top b\|$ and $(A^\top A)^{-1} = R^{-1}R^{-\top}$."""
     Q, R = jnp.linalg.qr(A)
     decrement = jnp.linalg.norm(Q.T @ b)
     R_inv = jax.scipy.linalg.solve_triangular(R, jnp.eye(R.shape[0], dtype=R.dtype), lower=False)
     return decrement, R_inv @ R_inv.T
+
+
+class _Raw(eqx.Module):
+    """The estimator's output before the unused rows and components are cut off."""
+
+    wrench: Float[Array, " 6"]
+    covariance: Float[Array, "6 6"]
+    residual: Float[Array, " 6"]
+    solution: Solution
+    status: FORCE_RESULTS
+    num_iterations: IntScalar
 
 
 @eqx.filter_jit
@@ -209,47 +221,60 @@ def _estimate(
     translation,
     measured_position,
     measured_rotation,
+    orientation_measured,
+    active,
     noise_covariance,
     prior_mean,
     prior_covariance,
     gravity,
-    sol0: Solution,
+    start: Solution,
+    tolerance,
+    max_iterations,
     options: dict,
-    settings: dict,
-) -> ForceEstimate:
+) -> _Raw:
+    """The estimator for every setting at once, so that a robot structure compiles one
+    program whether the orientation is measured or not and the moment estimated or not.
+
+    Always six residual rows and six wrench components: an orientation that is not
+    measured has zero weight (`orientation_measured` False; a placeholder rotation), and
+    a component that is not estimated (`active` 0) has a zero column and a unit row with
+    a zero right-hand side, so its step is exactly zero and it stays at its prior mean
+    (zero). The covariance's inactive block is then the identity, decoupled from the
+    active one, whose inverse is exactly that of the reduced problem. `noise_covariance`
+    and `prior_covariance` are block-diagonal across measured/unmeasured rows and
+    active/inactive components (the caller builds them so).
+    """
     dtype = jnp.result_type(float)
-    k = prior_mean.shape[0]
-    has_orientation = measured_rotation is not None
-    rows = 6 if has_orientation else 3
     L = jnp.linalg.cholesky(noise_covariance)
     M = jnp.linalg.cholesky(prior_covariance)
-    M_inv = jax.scipy.linalg.solve_triangular(M, jnp.eye(k, dtype=dtype), lower=True)
-    zero = jnp.zeros(3, dtype)
+    M_inv = jax.scipy.linalg.solve_triangular(M, jnp.eye(6, dtype=dtype), lower=True)
+    row_weight = jnp.concatenate(
+        [jnp.ones(3, dtype), jnp.full((3,), orientation_measured.astype(dtype))]
+    )
+    inactive = jnp.diag(1.0 - active)
 
     def loads_of(w):
-        moment = w[3:] if k == 6 else zero
-        return Loads(tip_force=w[:3], tip_moment=moment, gravity=gravity)
+        return Loads(tip_force=w[:3], tip_moment=w[3:], gravity=gravity)
 
     def residual_of(sol):
-        r = sol.tip_position - measured_position
-        if has_orientation:
-            r = jnp.concatenate([r, _rotation_vector(sol.tip_rotation @ measured_rotation.T)])
-        return r
+        # Not `weight * log(...)`: the placeholder can be half a turn from the tip,
+        # where the logarithm's Jacobian is infinite, and 0 * inf is NaN.
+        angle = jnp.where(
+            orientation_measured,
+            _rotation_vector(sol.tip_rotation @ measured_rotation.T),
+            jnp.zeros(3, dtype),
+        )
+        return jnp.concatenate([sol.tip_position - measured_position, angle])
 
     def whitened(w, sol, C):
         r = residual_of(sol)
-        J = C[:rows, :k]
-        if has_orientation:
-            J = jnp.concatenate([J[:3], _left_jacobian_inverse(r[3:]) @ J[3:]])
+        J = jnp.concatenate([C[:3], _left_jacobian_inverse(r[3:]) @ C[3:]])
         white = lambda x: jax.scipy.linalg.solve_triangular(L, x, lower=True)  # noqa: E731
-        A = jnp.concatenate([white(J), M_inv])
-        b = jnp.concatenate([white(r), M_inv @ (w - prior_mean)])
+        A = jnp.concatenate([row_weight[:, None] * white(J), M_inv]) * active[None, :]
+        A = jnp.concatenate([A, inactive])
+        b = jnp.concatenate([row_weight * white(r), M_inv @ (w - prior_mean), jnp.zeros(6, dtype)])
         return A, b
 
-    def usable(sol):
-        return sol.converged & sol.stable
-
-    w0 = prior_mean
     step_options = dict(
         integrator=options["integrator"],
         rtol=None,
@@ -257,14 +282,13 @@ def _estimate(
         max_steps=options["max_steps"],
         branch="nearest",
     )
-    m = rows + k
     init = _Carry(
         iteration=jnp.zeros((), jnp.int32),
         started=jnp.zeros((), bool),
-        w=w0,
-        solution=sol0,
-        A=jnp.zeros((m, k), dtype),
-        b=jnp.zeros(m, dtype),
+        w=prior_mean,
+        solution=start,
+        A=jnp.zeros((18, 6), dtype),
+        b=jnp.zeros(18, dtype),
         cost=jnp.asarray(jnp.inf, dtype),
         damping=jnp.zeros((), dtype),
         done=jnp.zeros((), bool),
@@ -273,22 +297,23 @@ def _estimate(
     )
 
     def cond(c: _Carry):
-        more = ~c.started | (c.iteration < settings["max_iterations"])
+        more = ~c.started | (c.iteration < max_iterations)
         return ~c.failed & ~c.done & ~c.stalled & more
 
     def body(c: _Carry):
         # The first pass only evaluates the start (so that the loop holds the one
         # compiled solve-with-compliance); later passes take a step from the last
         # accepted iterate.
-        step = _qr_step(c.A, c.b, c.damping)
+        step = active * _qr_step(c.A, c.b, c.damping)
         w_trial = jnp.where(c.started, c.w + step, c.w)
         C, sol_trial = _compliance(
             robot, rotation, translation, loads_of(w_trial), c.solution, step_options
         )
         A_trial, b_trial = whitened(w_trial, sol_trial, C)
         cost_trial = 0.5 * jnp.sum(b_trial**2)
-        good = usable(sol_trial) & jnp.all(jnp.isfinite(A_trial)) & jnp.isfinite(cost_trial)
-        accept = good & (cost_trial < c.cost)
+        # A physical robot rests at a stable equilibrium: an unstable one explains nothing.
+        good = sol_trial.converged & sol_trial.stable & jnp.all(jnp.isfinite(A_trial))
+        accept = good & jnp.isfinite(cost_trial) & (cost_trial < c.cost)
         pick = lambda new, old: jax.tree.map(  # noqa: E731
             lambda a, b: jnp.where(accept, a, b), new, old
         )
@@ -308,7 +333,7 @@ def _estimate(
             b=b,
             cost=jnp.where(accept, cost_trial, c.cost),
             damping=jnp.where(c.started, damping, 0.0),
-            done=accept & (decrement <= settings["tolerance"]),
+            done=accept & (decrement <= tolerance),
             stalled=c.started & (damping > 1e8),
             failed=~c.started & ~accept,
         )
@@ -322,16 +347,11 @@ def _estimate(
     ok = final.started & ~final.failed
     status = FORCE_RESULTS.where(ok, status, FORCE_RESULTS.no_initial_equilibrium)
     nan_unless = lambda v: jnp.where(ok, v, jnp.nan)  # noqa: E731
-    w = nan_unless(final.w)
-    covariance = nan_unless(covariance)
-    return ForceEstimate(
-        tip_force=w[:3],
-        tip_moment=w[3:] if k == 6 else jnp.where(ok, zero, jnp.nan),
-        covariance=covariance,
-        standard_deviation=jnp.sqrt(jnp.diagonal(covariance)),
+    return _Raw(
+        wrench=nan_unless(final.w),
+        covariance=nan_unless(covariance),
         residual=nan_unless(residual_of(final.solution)),
         solution=final.solution,
-        converged=status == FORCE_RESULTS.successful,
         status=status,
         num_iterations=final.iteration,
     )
@@ -373,15 +393,23 @@ def _spread(caller, name, value, blocks, dtype) -> Array:
                 f"standard deviations or a ({k}, {k}) covariance."
             )
         cov = jnp.eye(k, dtype=dtype) * jnp.asarray(value, dtype) ** 2
-    elif jnp.shape(value) == (k,):
+    elif np.shape(value) == (k,):
         cov = jnp.diag(jnp.asarray(value, dtype) ** 2)
-    elif jnp.shape(value) == (k, k):
+    elif np.shape(value) == (k, k):
         cov = jnp.asarray(value, dtype)
     else:
         raise ValueError(
             f"{caller}: `{name}` must be a standard deviation, a ({k},) array of standard "
-            f"deviations or a ({k}, {k}) covariance; got shape {jnp.shape(value)}."
+            f"deviations or a ({k}, {k}) covariance; got shape {np.shape(value)}."
         )
+    if np.shape(value) != (k, k):
+        stds = _concrete_or_none(value if not isinstance(value, tuple | list) else list(value))
+        if stds is not None and not np.all(stds > 0):
+            raise ValueError(
+                f"{caller}: the standard deviations in `{name}` must be positive; got "
+                f"{value}. A zero measurement noise is not a model: give the sensor's "
+                "(small) standard deviation."
+            )
     concrete = _concrete_or_none(cov)
     if concrete is not None:
         if not np.all(np.isfinite(concrete)):
@@ -411,11 +439,11 @@ def _prior(caller, prior, k, dtype):
         and not all(np.ndim(v) == 0 for v in prior)
     ):
         mean, prior = prior
-        if jnp.shape(mean) != (k,):
+        if np.shape(mean) != (k,):
             what = "force and moment" if k == 6 else "force"
             raise ValueError(
                 f"{caller}: the prior mean must have shape ({k},), the {what} being "
-                f"estimated; got shape {jnp.shape(mean)}."
+                f"estimated; got shape {np.shape(mean)}."
             )
         mean = jnp.asarray(mean, dtype)
     if k == 3 and isinstance(prior, tuple | list) and len(prior) == 2:
@@ -496,18 +524,18 @@ def estimate_tip_force(
     dtype = jnp.result_type(float)
     rotation = jnp.asarray(rotation, dtype)
     translation = jnp.asarray(translation, dtype)
-    if jnp.shape(measured_tip_position) != (3,):
+    if np.shape(measured_tip_position) != (3,):
         raise ValueError(
             f"{caller}: `measured_tip_position` must have shape (3,) (m, world frame); got "
-            f"shape {jnp.shape(measured_tip_position)}. Use jax.vmap for many measurements."
+            f"shape {np.shape(measured_tip_position)}. Use jax.vmap for many measurements."
         )
     measured_tip_position = jnp.asarray(measured_tip_position, dtype)
     has_orientation = measured_tip_rotation is not None
     if has_orientation:
-        if jnp.shape(measured_tip_rotation) != (3, 3):
+        if np.shape(measured_tip_rotation) != (3, 3):
             raise ValueError(
                 f"{caller}: `measured_tip_rotation` must be a (3, 3) rotation matrix (body "
-                f"axes as columns); got shape {jnp.shape(measured_tip_rotation)}."
+                f"axes as columns); got shape {np.shape(measured_tip_rotation)}."
             )
         measured_tip_rotation = jnp.asarray(measured_tip_rotation, dtype)
     if estimate_moment is None:
@@ -538,33 +566,55 @@ def estimate_tip_force(
     # equilibrium Newton reaches from it if that is stable. Solved by `solve` itself, so
     # that its compiled program is shared with the user's loaded solves, and under vmap
     # over measurements it is solved once for the batch (it does not depend on them).
-    start_force = prior_mean[:3]
-    start_moment = prior_mean[3:] if k == 6 else jnp.zeros(3, dtype)
+    eye3 = jnp.eye(3, dtype=dtype)
+    zero33 = jnp.zeros((3, 3), dtype)
+    block = lambda a, b: jnp.block([[a, zero33], [zero33, b]])  # noqa: E731
+    if k == 3:
+        prior_mean = jnp.concatenate([prior_mean, jnp.zeros(3, dtype)])
+        prior_covariance = block(prior_covariance, eye3)
+    if not has_orientation:
+        noise_covariance = block(noise_covariance, eye3)
+        measured_tip_rotation = eye3  # a placeholder, weighted zero
     start = solve(
         robot,
         rotation,
         translation,
-        tip_force=start_force,
-        tip_moment=start_moment,
+        tip_force=prior_mean[:3],
+        tip_moment=prior_mean[3:],
         gravity=gravity,
         initial_guess=initial_guess,
         integrator=integrator,
         max_steps=int(max_steps),
         throw=False,
     )
-    options = dict(integrator=integrator, max_steps=int(max_steps))
-    settings = dict(tolerance=float(tolerance), max_iterations=int(max_iterations))
-    return _estimate(
+    raw = _estimate(
         robot,
         rotation,
         translation,
         measured_tip_position,
         measured_tip_rotation,
+        jnp.asarray(has_orientation),
+        jnp.asarray([1.0] * k + [0.0] * (6 - k), dtype),
         noise_covariance,
         prior_mean,
         prior_covariance,
         loads.gravity,
         start,
-        options,
-        settings,
+        # Arrays, not static numbers: another tolerance or cap does not compile again.
+        jnp.asarray(float(tolerance), dtype),
+        jnp.asarray(int(max_iterations), jnp.int32),
+        dict(integrator=integrator, max_steps=int(max_steps)),
+    )
+    rows = 6 if has_orientation else 3
+    covariance = raw.covariance[:k, :k]
+    return ForceEstimate(
+        tip_force=raw.wrench[:3],
+        tip_moment=raw.wrench[3:],
+        covariance=covariance,
+        standard_deviation=jnp.sqrt(jnp.diagonal(covariance)),
+        residual=raw.residual[:rows],
+        solution=raw.solution,
+        converged=raw.status == FORCE_RESULTS.successful,
+        status=raw.status,
+        num_iterations=raw.num_iterations,
     )

@@ -106,3 +106,33 @@ def two_tube_near_threshold(fraction, transmission=0.0, unequal=False, length=0.
     ]
     translation = jnp.full((2,), -transmission)
     return idealised_robot(tubes), translation, fraction * lam_threshold
+
+
+def rotation_from_vector(v):
+    """exp(hat(v)) by Rodrigues' formula (NumPy): the rotation by |v| rad about v."""
+    v = np.asarray(v, dtype=float)
+    angle = np.linalg.norm(v)
+    K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    if angle < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + np.sin(angle) / angle * K + (1 - np.cos(angle)) / angle**2 * (K @ K)
+
+
+def gaussian_spread_statistics(errors, covariance):
+    """How well `errors` (N, k) look like N draws from N(0, covariance).
+
+    Returns `(mean_statistic, covariance_statistic, whitened_covariance)`: with the errors
+    whitened by the covariance's Cholesky factor (e_j ~ N(0, I) if the covariance is
+    right), `N |mean(e)|^2 ~ chi2(k)`, and the likelihood-ratio statistic for
+    `Cov(e) = I`, `N (tr S - log det S - k) ~ chi2(k (k + 1) / 2)` (S the sample
+    covariance about the sample mean); both compared with `scipy.stats.chi2.ppf`.
+    """
+    errors = np.asarray(errors, dtype=float)
+    N, k = errors.shape
+    L = np.linalg.cholesky(np.asarray(covariance, dtype=float))
+    e = np.linalg.solve(L, errors.T).T
+    mean = e.mean(axis=0)
+    S = np.cov(e.T, bias=True)
+    mean_statistic = N * float(mean @ mean)
+    covariance_statistic = N * float(np.trace(S) - np.linalg.slogdet(S)[1] - k)
+    return mean_statistic, covariance_statistic, S
