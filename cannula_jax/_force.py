@@ -405,10 +405,15 @@ def _spread(caller, name, value, blocks, dtype) -> Array:
     if np.shape(value) != (k, k):
         stds = _concrete_or_none(value if not isinstance(value, tuple | list) else list(value))
         if stds is not None and not np.all(stds > 0):
+            hint = (
+                " A zero measurement noise is not a model: give the sensor's (small) "
+                "standard deviation."
+                if name == "noise"
+                else ""
+            )
             raise ValueError(
                 f"{caller}: the standard deviations in `{name}` must be positive; got "
-                f"{value}. A zero measurement noise is not a model: give the sensor's "
-                "(small) standard deviation."
+                f"{value}.{hint}"
             )
     concrete = _concrete_or_none(cov)
     if concrete is not None:
@@ -419,10 +424,8 @@ def _spread(caller, name, value, blocks, dtype) -> Array:
         eigenvalues = np.linalg.eigvalsh(concrete)
         if not eigenvalues[0] > 0:
             raise ValueError(
-                f"{caller}: `{name}` must be positive definite (positive standard "
-                f"deviations); its smallest eigenvalue is {eigenvalues[0]:.3g}. A zero "
-                "measurement noise is not a model: give the sensor's (small) standard "
-                "deviation."
+                f"{caller}: `{name}` must be positive definite; its smallest eigenvalue is "
+                f"{eigenvalues[0]:.3g}."
             )
     return cov
 
