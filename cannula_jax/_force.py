@@ -27,7 +27,7 @@ $$\hat w = \arg\min_w\ \Phi(w), \qquad \Phi(w) = \tfrac12\, r^\top \Sigma^{-1} r
 $3\times3$ position-force block of the compliance is invertible) but not force and moment
 together: a tip moment moves the tip too, so positions alone cannot tell a moment from a
 force. Estimating all six from positions leaves three directions of $w$ to the prior
-(their posterior is the prior's). Hence the default: the force only, moment held at zero,
+(on the null space of $J$ the posterior precision is exactly the prior's). Hence the default: the force only, moment held at zero,
 unless the tip orientation is measured (6 equations for 6 unknowns) or `estimate_moment`
 is asked for.
 
@@ -47,12 +47,14 @@ a trial is solved warm-started from the current equilibrium (`branch="nearest"`,
 continuation in the load) and accepted if it converged, is stable and lowers $\Phi$
 ($\lambda \leftarrow \lambda/3$), else $\lambda \leftarrow \max(4\lambda, 10^{-3})$. The
 iteration stops when the Newton decrement $\nu = \|Q^\top b\|$ (the undamped step's length
-in posterior standard deviations, $\nu^2 = \delta^\top H\delta$) is at most `tolerance`.
-Everything is one `lax.while_loop`, so it jits and vmaps.
+in posterior standard deviations, $\nu^2 = \delta^\top H\delta$, $H = A^\top A$) is at most
+`tolerance`; it has stalled when $\lambda$ exceeds $10^8$. Everything is one
+`lax.while_loop`, so it jits and vmaps, and one compiled program serves every setting
+(orientation measured or not, moment estimated or not; see `_estimate`).
 
 **Uncertainty.** The Laplace (Gauss--Newton) posterior covariance at $\hat w$,
 
-$$\mathrm{Cov}(\hat w) = \big(J^\top\Sigma^{-1}J + P^{-1}\big)^{-1} = (R^\top R)^{-1},$$
+$$\mathrm{Cov}(\hat w) = H^{-1} = \big(J^\top\Sigma^{-1}J + P^{-1}\big)^{-1} = (R^\top R)^{-1},$$
 
 $R$ the triangular factor of $A$. For small noise it is also the spread of $\hat w$ over
 repeated measurements (exactly $H^{-1} - H^{-1}P^{-1}H^{-1}$ to first order, which the
@@ -96,9 +98,9 @@ class FORCE_RESULTS(eqx.Enumeration):  # noqa: N801  (named like optimistix's RE
         "model's numerical precision. The wrench returned is the last accepted iterate."
     )
     no_initial_equilibrium = (
-        "No stable equilibrium was found at the starting wrench (the prior mean), so there "
-        "was nothing to iterate from: all outputs are NaN. Check the actuation, or give an "
-        "`initial_guess`."
+        "No stable equilibrium was found at the starting wrench (the prior mean, or the "
+        "previous estimate's), so there was nothing to iterate from: all outputs are NaN. "
+        "Check the actuation, or give another `initial_guess`."
     )
 
 
@@ -227,6 +229,7 @@ def _estimate(
     prior_mean,
     prior_covariance,
     gravity,
+    start_wrench,
     start: Solution,
     tolerance,
     max_iterations,
@@ -285,7 +288,7 @@ def _estimate(
     init = _Carry(
         iteration=jnp.zeros((), jnp.int32),
         started=jnp.zeros((), bool),
-        w=prior_mean,
+        w=start_wrench,
         solution=start,
         A=jnp.zeros((18, 6), dtype),
         b=jnp.zeros(18, dtype),
@@ -468,7 +471,7 @@ def estimate_tip_force(
     prior=None,
     estimate_moment: bool | None = None,
     gravity: ArrayLike | None = None,
-    initial_guess: Solution | None = None,
+    initial_guess: ForceEstimate | Solution | None = None,
     tolerance: float = 1e-6,
     max_iterations: int = 20,
     integrator: AbstractIntegrator = FixedSteps(),
@@ -506,8 +509,12 @@ def estimate_tip_force(
       moment held at zero. From positions alone the moment is not observable: its
       estimate is then mostly the prior (see `cannula_jax._force`).
     - `gravity`: `(3,)` m/s^2, a known gravity load held fixed (tubes need densities).
-    - `initial_guess`: a [`Solution`][] to start the first equilibrium (at the prior mean)
-      from; default: solved from scratch (the stable branch of lowest energy).
+    - `initial_guess`: where to start. A previous [`ForceEstimate`][] (tracking a
+      stream of measurements, the actuation may have moved): the iteration starts at
+      its wrench, its equilibrium continued to this actuation, so a small change takes a
+      step or two (and no from-scratch solve). A [`Solution`][]: the first equilibrium
+      (at the prior mean) is solved from it. Default: the prior mean, its equilibrium
+      solved from scratch (the stable branch of lowest energy).
     - `tolerance`: stop when the Newton decrement (the remaining step, in posterior
       standard deviations) is at most this.
     - `max_iterations`: cap on the steps. `integrator`, `max_steps`: as for [`solve`][].
@@ -558,17 +565,11 @@ def estimate_tip_force(
         raise ValueError(f"{caller}: `max_iterations` must be >= 0; got {max_iterations}.")
     # Validates gravity (shape; densities) as `solve` would; the wrench is filled in later.
     loads = make_loads(caller, robot, jnp.zeros(3, dtype), None, gravity, dtype)
-    if initial_guess is not None and not isinstance(initial_guess, Solution):
+    if initial_guess is not None and not isinstance(initial_guess, ForceEstimate | Solution):
         raise ValueError(
-            f"{caller}: `initial_guess` must be a cj.Solution (e.g. the robot's unloaded "
-            f"solution, or a previous estimate's `solution`); got {type(initial_guess).__name__}."
+            f"{caller}: `initial_guess` must be a cj.ForceEstimate (a previous estimate) or "
+            f"a cj.Solution; got {type(initial_guess).__name__}."
         )
-    check_guess(caller, robot, initial_guess, True)
-    # The equilibrium at the prior mean (the wrench held when the moment is not
-    # estimated): from scratch, the stable branch of lowest energy; from a guess, the
-    # equilibrium Newton reaches from it if that is stable. Solved by `solve` itself, so
-    # that its compiled program is shared with the user's loaded solves, and under vmap
-    # over measurements it is solved once for the batch (it does not depend on them).
     eye3 = jnp.eye(3, dtype=dtype)
     zero33 = jnp.zeros((3, 3), dtype)
     block = lambda a, b: jnp.block([[a, zero33], [zero33, b]])  # noqa: E731
@@ -578,18 +579,39 @@ def estimate_tip_force(
     if not has_orientation:
         noise_covariance = block(noise_covariance, eye3)
         measured_tip_rotation = eye3  # a placeholder, weighted zero
-    start = solve(
-        robot,
-        rotation,
-        translation,
-        tip_force=prior_mean[:3],
-        tip_moment=prior_mean[3:],
-        gravity=gravity,
-        initial_guess=initial_guess,
-        integrator=integrator,
-        max_steps=int(max_steps),
-        throw=False,
-    )
+    start_wrench = prior_mean
+    if isinstance(initial_guess, ForceEstimate):
+        if np.shape(initial_guess.tip_force) != (3,):
+            raise ValueError(
+                f"{caller}: `initial_guess` must be one estimate, not a batch of "
+                f"{np.shape(initial_guess.tip_force)[:-1]}; under vmap, map over it too."
+            )
+        # Its wrench (the moment zeroed where it is not estimated now) and its loaded
+        # equilibrium: the loop's first pass solves there, warm-started, at this
+        # actuation (continuation, as along a motion), so no separate solve is needed. A
+        # failed previous estimate is NaN and gives `no_initial_equilibrium`.
+        start_wrench = jnp.concatenate([initial_guess.tip_force, initial_guess.tip_moment])
+        start_wrench = start_wrench * jnp.asarray([1.0] * k + [0.0] * (6 - k), dtype)
+        start = initial_guess.solution
+    else:
+        check_guess(caller, robot, initial_guess, True)
+        # The equilibrium at the prior mean: from scratch, the stable branch of lowest
+        # energy; from a guess, the equilibrium Newton reaches from it if that is stable.
+        # Solved by `solve` itself, so that its compiled program is shared with the
+        # user's loaded solves, and under vmap over measurements alone it is solved once
+        # for the batch (it does not depend on them).
+        start = solve(
+            robot,
+            rotation,
+            translation,
+            tip_force=start_wrench[:3],
+            tip_moment=start_wrench[3:],
+            gravity=gravity,
+            initial_guess=initial_guess,
+            integrator=integrator,
+            max_steps=int(max_steps),
+            throw=False,
+        )
     raw = _estimate(
         robot,
         rotation,
@@ -602,6 +624,7 @@ def estimate_tip_force(
         prior_mean,
         prior_covariance,
         loads.gravity,
+        start_wrench,
         start,
         # Arrays, not static numbers: another tolerance or cap does not compile again.
         jnp.asarray(float(tolerance), dtype),

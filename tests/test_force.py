@@ -151,6 +151,36 @@ def test_iteration_cap_is_a_status_not_an_error(robot, truth):
     assert np.all(np.isfinite(one.covariance))
 
 
+def test_a_tight_prior_wins_over_the_measurement(robot, truth):
+    # A prior of 1 uN about another force: the data's precision (standard deviations of
+    # mN) is negligible beside it, so the posterior is the prior. Also starts the
+    # iteration away from zero (at the prior mean).
+    mean = FORCES[0]
+    est = estimate(robot, truth(FORCES[1]).tip_position, prior=(mean, 1e-6))
+    assert bool(est.converged), est.message
+    np.testing.assert_allclose(est.tip_force, mean, rtol=0.0, atol=3e-6)
+    np.testing.assert_allclose(est.standard_deviation, 1e-6, rtol=1e-4)
+
+
+def test_tracking_from_the_previous_estimate(robot, truth):
+    # A stream: the robot moves a little and the force changes a little. Starting from
+    # the previous estimate gives the estimate from scratch, in fewer iterations.
+    previous = estimate(robot, truth(FORCES[0]).tip_position, noise=1e-6)
+    moved = ROTATION + np.array([0.02, -0.01, 0.015])
+    force = FORCES[0] + np.array([2e-3, -1e-3, 1e-3])
+    tip = cj.solve(
+        robot, moved, TRANSLATION, tip_force=jnp.asarray(force), tip_moment=jnp.zeros(3)
+    ).tip_position
+    scratch = cj.estimate_tip_force(robot, moved, TRANSLATION, tip, noise=1e-6)
+    tracked = cj.estimate_tip_force(
+        robot, moved, TRANSLATION, tip, noise=1e-6, initial_guess=previous
+    )
+    assert bool(scratch.converged) and bool(tracked.converged), tracked.message
+    np.testing.assert_allclose(tracked.tip_force, force, rtol=1e-6)
+    np.testing.assert_allclose(tracked.tip_force, scratch.tip_force, rtol=1e-8)
+    assert int(tracked.num_iterations) < int(scratch.num_iterations)
+
+
 # --- Orientation measured: force and moment ----------------------------------------------
 
 WRENCH = (np.array([0.02, -0.01, 0.015]), np.array([2e-4, -1e-4, 3e-4]))
@@ -207,7 +237,7 @@ def test_orientation_measurement_recovers_force_and_moment(robot, truth):
         (dict(estimate_moment=True, prior=1.0), "ambiguous"),
         (dict(noise=(1e-4, 1e-3)), "one entry per block"),
         (dict(tolerance=0.0), "`tolerance` must be positive"),
-        (dict(initial_guess=np.zeros(3)), "must be a cj.Solution"),
+        (dict(initial_guess=np.zeros(3)), "must be a cj.ForceEstimate"),
     ],
 )
 def test_bad_inputs_are_value_errors_naming_the_field(robot, kwargs, message):
