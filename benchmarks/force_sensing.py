@@ -6,10 +6,11 @@ On the 3-tube test robot at one actuation: synthetic tips from `cj.solve` under 
 forces plus Gaussian noise (0.1 mm), estimated one by one. Reports the errors in reported
 standard deviations (force components, and the Mahalanobis distance), the ratio of the
 sample spread to the reported standard deviations, the compile times (separately, via
-`lower().compile()`), the latency of one estimate (the public call, and the whole call
-under one `jit`), and the throughput of `jax.vmap` over a batch of measurements at one
-actuation, and with the actuation batched too (as for measurements along a motion: the
-start equilibrium is then solved per element). Float64, the default device; outputs are blocked on.
+`lower().compile()`), the latency of one estimate (the public call, the whole call under
+one `jit`, and a call started from the previous estimate), and the throughput of
+`jax.vmap` over a batch of measurements at one actuation, and with the actuation batched
+too (as for measurements along a motion: the start equilibrium is then solved per
+element). Float64, the default device; outputs are blocked on.
 """
 
 import argparse
@@ -58,7 +59,9 @@ def run(draws: int, batch: int, seed: int = 0) -> dict:
     def estimate(a, b, z):
         return cj.estimate_tip_force(robot, a, b, z, noise=SIGMA)
 
-    truths = [cj.solve(robot, a, b, tip_force=jnp.asarray(f), tip_moment=jnp.zeros(3)) for f in FORCES]
+    truths = [
+        cj.solve(robot, a, b, tip_force=jnp.asarray(f), tip_moment=jnp.zeros(3)) for f in FORCES
+    ]
 
     # Accuracy: draws per force, one by one (the public call).
     in_sd, mahalanobis, spread, iterations = [], [], [], []
@@ -96,7 +99,16 @@ def run(draws: int, batch: int, seed: int = 0) -> dict:
     compiled = jitted.lower(a, b, z0).compile()
     compile_single = time.perf_counter() - start
     _, kernel = _timed(lambda: compiled(a, b, z0), repeat=30)
+    # Tracking: the previous estimate as the start, a new measurement 0.1 mm away.
+    previous = estimate(a, b, z0)
+    z1 = z0 + SIGMA * jnp.asarray(rng.standard_normal(3))
+    tracked, tracking = _timed(
+        lambda: cj.estimate_tip_force(robot, a, b, z1, noise=SIGMA, initial_guess=previous),
+        repeat=30,
+    )
     report["single"] = dict(
+        tracking_call_median_ms=1e3 * float(np.median(tracking)),
+        tracking_iterations=int(tracked.num_iterations),
         public_call_median_ms=1e3 * float(np.median(public)),
         jit_compile_s=compile_single,
         jit_call_median_ms=1e3 * float(np.median(kernel)),

@@ -27,9 +27,9 @@ $$\hat w = \arg\min_w\ \Phi(w), \qquad \Phi(w) = \tfrac12\, r^\top \Sigma^{-1} r
 $3\times3$ position-force block of the compliance is invertible) but not force and moment
 together: a tip moment moves the tip too, so positions alone cannot tell a moment from a
 force. Estimating all six from positions leaves three directions of $w$ to the prior
-(on the null space of $J$ the posterior precision is exactly the prior's). Hence the default: the force only, moment held at zero,
-unless the tip orientation is measured (6 equations for 6 unknowns) or `estimate_moment`
-is asked for.
+(on the null space of $J$ the posterior precision is exactly the prior's). Hence the
+default: the force only, moment held at zero, unless the tip orientation is measured (6
+equations for 6 unknowns) or `estimate_moment` is asked for.
 
 **Method.** Levenberg--Marquardt on the whitened problem: with $\Sigma = LL^\top$ and
 $P = MM^\top$, $\Phi = \tfrac12\|b(w)\|^2$ with $b = (L^{-1}r,\ M^{-1}(w - \mu))$, whose

@@ -48,7 +48,10 @@ def truth(robot):
         key = (tuple(np.round(force, 12)), tuple(np.round(moment, 12)))
         if key not in cache:
             cache[key] = cj.solve(
-                robot, ROTATION, TRANSLATION, tip_force=jnp.asarray(force),
+                robot,
+                ROTATION,
+                TRANSLATION,
+                tip_force=jnp.asarray(force),
                 tip_moment=jnp.asarray(moment),
             )
         return cache[key]
@@ -198,7 +201,8 @@ def test_orientation_measurement_recovers_force_and_moment(robot, truth):
     )
     assert bool(exact.converged), exact.message
     assert exact.covariance.shape == (6, 6) and exact.residual.shape == (6,)
-    for name, got, want in (("force", exact.tip_force, force), ("moment", exact.tip_moment, moment)):
+    pairs = (("force", exact.tip_force, force), ("moment", exact.tip_moment, moment))
+    for name, got, want in pairs:
         error = np.linalg.norm(np.asarray(got) - want) / np.linalg.norm(want)
         assert error <= 1e-6, f"{name}: relative error {error:.2e}"
 
