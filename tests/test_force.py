@@ -197,7 +197,9 @@ def test_orientation_measurement_recovers_force_and_moment(robot, truth):
         robot,
         sol.tip_position,
         measured_tip_rotation=sol.tip_rotation,
-        noise=(1e-6, 1e-5),
+        # Nominal noises small enough that the prior's pull (about (sd / prior sd)^2,
+        # force and moment being nearly collinear at the tip) is far below 1e-6.
+        noise=(1e-6, 1e-7),
     )
     assert bool(exact.converged), exact.message
     assert exact.covariance.shape == (6, 6) and exact.residual.shape == (6,)
