@@ -148,10 +148,15 @@ def _chunk(robot, rotations, translations, loads, guesses, real, integrator, opt
         return start_table(field, rotation, sec, integrator, substeps, PRIMARY_STARTS, active)
 
     N = rotations.shape[0]
-    table, primary = jax.vmap(starts)(jnp.arange(N))
     warm = guesses is not None
-    if warm:
-        table = jnp.concatenate([guesses[:, None, :], table], axis=1)
+    if warm and branch == "nearest":
+        # Newton from the warm starts only (e.g. every start of a multistart).
+        table, primary, slots = guesses[:, None, :], jnp.zeros(N, int), 0
+    else:
+        table, primary = jax.vmap(starts)(jnp.arange(N))
+        slots = PRIMARY_STARTS
+        if warm:
+            table = jnp.concatenate([guesses[:, None, :], table], axis=1)
     found = run_lanes(
         problem,
         table,
@@ -159,7 +164,7 @@ def _chunk(robot, rotations, translations, loads, guesses, real, integrator, opt
         ok,
         warm=warm,
         branch=branch,
-        primary_slots=PRIMARY_STARTS,
+        primary_slots=slots,
         integrator=integrator,
         substeps=substeps,
         rtol=rtol,

@@ -372,11 +372,7 @@ def _spread(caller, name, value, blocks, dtype) -> Array:
     standard deviations or a `(k, k)` covariance. `blocks` is a list of
     `(size, description)`."""
     k = sum(size for size, _ in blocks)
-    if (
-        isinstance(value, tuple | list)
-        and len(value) != k
-        and all(np.ndim(v) == 0 for v in value)
-    ):
+    if isinstance(value, tuple | list) and len(value) != k and all(np.ndim(v) == 0 for v in value):
         if len(value) != len(blocks):
             names = ", ".join(description for _, description in blocks)
             raise ValueError(

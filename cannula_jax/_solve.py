@@ -95,9 +95,14 @@ def _search(inputs):
     )
     integrator = options.integrator
     substeps = options.substeps_for(robot)
-    table, primary = start_table(field, rotation, secs, integrator, substeps, PRIMARY_STARTS)
-    if options.warm:
-        table = jnp.concatenate([guess[None], table])
+    if options.warm and options.branch == "nearest":
+        # Newton from the warm start only: no other start is ever needed.
+        table, primary, slots = guess[None], jnp.zeros((), int), 0
+    else:
+        table, primary = start_table(field, rotation, secs, integrator, substeps, PRIMARY_STARTS)
+        slots = PRIMARY_STARTS
+        if options.warm:
+            table = jnp.concatenate([guess[None], table])
     found = lanes(
         lambda e: (field, rotation, secs),
         table[None],
@@ -105,7 +110,7 @@ def _search(inputs):
         (actuation_ok & parameters_ok)[None],
         warm=options.warm,
         branch=options.branch,
-        primary_slots=PRIMARY_STARTS,
+        primary_slots=slots,
         integrator=integrator,
         substeps=substeps,
         rtol=options.rtol,

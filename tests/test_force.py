@@ -25,9 +25,7 @@ import cannula_jax as cj
 ROTATION = np.array([0.4, -1.3, 2.0])
 TRANSLATION = cj.examples.TEST_ROBOT_TRANSLATION
 #: Known tip forces, N (world frame): tens of mN deflect the test robot's tip by mm.
-FORCES = np.array(
-    [[0.03, -0.02, 0.01], [-0.05, 0.01, 0.0], [0.0, 0.04, -0.02], [0.01, 0.01, 0.03]]
-)
+FORCES = np.array([[0.03, -0.02, 0.01], [-0.05, 0.01, 0.0], [0.0, 0.04, -0.02], [0.01, 0.01, 0.03]])
 SIGMA = 1e-4  # position noise, m (a good optical tracker)
 SPREAD_SIGMA = 2e-5  # for the spread over draws: small enough that the model is linear over it
 DRAWS = 200
@@ -254,8 +252,6 @@ def test_bad_inputs_are_value_errors_naming_the_field(robot, kwargs, message):
 def test_measured_position_shape_is_checked(robot):
     with pytest.raises(ValueError, match="measured_tip_position"):
         estimate(robot, np.zeros((5, 3)))
-
-
 
 
 @pytest.mark.slow  # compiles the batched program (the rest share one)
