@@ -6,6 +6,8 @@ import warnings
 
 import jax.numpy as jnp
 import numpy as np
+import scipy.optimize
+import scipy.special
 
 import cannula_jax as cj
 
@@ -106,3 +108,112 @@ def two_tube_near_threshold(fraction, transmission=0.0, unequal=False, length=0.
     ]
     translation = jnp.full((2,), -transmission)
     return idealised_robot(tubes), translation, fraction * lam_threshold
+
+
+# --- External loads ----------------------------------------------------------------------
+
+#: Nitinol, kg/m^3.
+NITINOL_DENSITY = 6450.0
+
+
+def with_density(robot, density=NITINOL_DENSITY):
+    """The same tubes with a density (kg/m^3, one for all or one per tube), so that gravity
+    can load them. The robot's structure is that of any other robot built this way."""
+    densities = np.broadcast_to(np.asarray(density, float), (robot.num_tubes,))
+    tubes = []
+    for t, rho in zip(robot.tubes, densities):
+        elastic = (
+            dict(poisson_ratio=t.poisson_ratio)
+            if t.poisson_ratio is not None
+            else dict(shear_modulus=t.shear_modulus_)
+        )
+        tubes.append(
+            cj.Tube(
+                outer_diameter=t.outer_diameter,
+                inner_diameter=t.inner_diameter,
+                youngs_modulus=t.youngs_modulus,
+                length=t.length,
+                precurvature=t.precurvature,
+                density=float(rho),
+                **elastic,
+            )
+        )
+    return idealised_robot(tubes)
+
+
+def loaded_test_robot():
+    """`cj.examples.three_tube_test_robot()` with nitinol's density: the structure that the
+    load tests share (one compilation), built from Arc precurvatures and Poisson ratios."""
+    return with_density(cj.examples.three_tube_test_robot())
+
+
+def loaded_reference_robot(case):
+    """A reference case's robot with the structure of `loaded_test_robot` (Arc precurvatures
+    for untwisted tubes, nu = E / (2 G) - 1, a density on every tube: the case's, else
+    nitinol's, which is harmless where the case has no gravity)."""
+    tubes = []
+    for t in case["inputs"]["tubes"]:
+        assert t["tau_per_m"] == 0.0, "loaded reference cases are circular"
+        tubes.append(
+            cj.Tube(
+                outer_diameter=t["od_m"],
+                inner_diameter=t["id_m"],
+                youngs_modulus=t["E_Pa"],
+                poisson_ratio=t["E_Pa"] / (2 * t["G_Pa"]) - 1,
+                length=t["straight_length_m"] + t["curved_length_m"],
+                precurvature=cj.Arc(curvature=t["kappa_per_m"], start=t["straight_length_m"]),
+                density=t.get("density_kg_m3", NITINOL_DENSITY),
+            )
+        )
+    return idealised_robot(tubes)
+
+
+def straight_bundle(span=0.1):
+    """The test robot's three tubes made straight, with nitinol's density, translated so that
+    all three tips are flush at `s = span`: one straight cantilever of stiffness
+    sum(E_i I_i) and weight sum(rho_i A_i) per metre, with the structure of
+    `loaded_test_robot` (zero-curvature arcs, whose breakpoints cut the span in quarters).
+    Returns (robot, translation)."""
+    tubes, translation = [], []
+    for k, t in enumerate(cj.examples.three_tube_test_robot().tubes):
+        length = float(t.length)
+        beta = span - length
+        breakpoint = (k + 1) * span / 4  # in s; the tube's own arc length is s - beta
+        tubes.append(
+            cj.Tube(
+                outer_diameter=t.outer_diameter,
+                inner_diameter=t.inner_diameter,
+                youngs_modulus=t.youngs_modulus,
+                poisson_ratio=t.poisson_ratio,
+                length=length,
+                precurvature=cj.Arc(curvature=0.0, start=breakpoint - beta),
+                density=NITINOL_DENSITY,
+            )
+        )
+        translation.append(beta)
+    return idealised_robot(tubes), jnp.asarray(translation)
+
+
+def rotation_vector(R):
+    """The rotation vector (axis times angle, rad) of a rotation matrix (angle < pi)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(np.asarray(R)).as_rotvec()
+
+
+def elliptic_elastica(EI, L, F):
+    """Tip (dx, dz) of a cantilever under a perpendicular dead tip force F, in closed form.
+
+    With $1 + \\sin\\theta = 2p^2\\sin^2\\phi$ the first integral of the elastica gives
+    $L\\sqrt{F/EI} = K(p) - F(\\phi_1, p)$, $\\sin\\phi_1 = 1/(p\\sqrt2)$, and
+    $x = L - 2\\sqrt{EI/F}\\,(E(p) - E(\\phi_1, p))$, $z = \\sqrt{EI/F}\\sqrt{2(2p^2 - 1)}$
+    (Bisshopp & Drucker 1945). SciPy's elliptic integrals take the parameter $m = p^2$.
+    """
+    phi1 = lambda m: np.arcsin(1 / np.sqrt(2 * m))
+    span = lambda m: scipy.special.ellipk(m) - scipy.special.ellipkinc(phi1(m), m)
+    m = scipy.optimize.brentq(
+        lambda m: span(m) - L * np.sqrt(F / EI), 0.5 + 1e-15, 1 - 1e-15, xtol=1e-15, rtol=1e-15
+    )
+    x = L - 2 * np.sqrt(EI / F) * (scipy.special.ellipe(m) - scipy.special.ellipeinc(phi1(m), m))
+    z = np.sqrt(EI / F) * np.sqrt(2 * (2 * m - 1))
+    return np.array([x, z - L])

@@ -7,9 +7,7 @@ cantilevers, the circular arc under a tip moment, the elliptic-integral elastica
 
 import numpy as np
 import pytest
-import scipy.optimize
-import scipy.special
-from helpers import assert_close, reference_cases, reference_robot, tube
+from helpers import assert_close, elliptic_elastica, reference_cases, reference_robot, tube
 
 import cannula_jax as cj
 from benchmarks import baselines
@@ -146,24 +144,6 @@ def test_axial_tip_moment_twists_the_inner_tube():
     assert_close("base_torque", out["base_torque"], [Mz, 0.0], atol=1e-14)
     assert_close("base_twist", out["base_twist"], alpha - beta * [Mz / GJ[0], 0.0], atol=1e-12)
     assert_close("tip_position", out["tip_position"], [0.0, 0.0, LENGTH + beta[0]], atol=1e-12)
-
-
-def elliptic_elastica(EI, L, F):
-    """Tip (dx, dz) of a cantilever under a perpendicular dead tip force F, in closed form.
-
-    With $1 + \\sin\\theta = 2p^2\\sin^2\\phi$ the first integral of the elastica gives
-    $L\\sqrt{F/EI} = K(p) - F(\\phi_1, p)$, $\\sin\\phi_1 = 1/(p\\sqrt2)$, and
-    $x = L - 2\\sqrt{EI/F}\\,(E(p) - E(\\phi_1, p))$, $z = \\sqrt{EI/F}\\sqrt{2(2p^2 - 1)}$
-    (Bisshopp & Drucker 1945). SciPy's elliptic integrals take the parameter $m = p^2$.
-    """
-    phi1 = lambda m: np.arcsin(1 / np.sqrt(2 * m))
-    span = lambda m: scipy.special.ellipk(m) - scipy.special.ellipkinc(phi1(m), m)
-    m = scipy.optimize.brentq(
-        lambda m: span(m) - L * np.sqrt(F / EI), 0.5 + 1e-15, 1 - 1e-15, xtol=1e-15, rtol=1e-15
-    )
-    x = L - 2 * np.sqrt(EI / F) * (scipy.special.ellipe(m) - scipy.special.ellipeinc(phi1(m), m))
-    z = np.sqrt(EI / F) * np.sqrt(2 * (2 * m - 1))
-    return np.array([x, z - L])
 
 
 @pytest.mark.parametrize("F", [5.0, 10.0])
