@@ -69,7 +69,16 @@ def _equal_3d(ax, points_mm: np.ndarray) -> None:
     ax.set_box_aspect((1, 1, 1))
 
 
-def plot_backbone(solution, ax=None, *, tube_names=None, frame: bool = True, title=None):
+def plot_backbone(
+    solution,
+    ax=None,
+    *,
+    tube_names=None,
+    frame: bool = True,
+    title=None,
+    tip_force=None,
+    force_scale=None,
+):
     """Draw the backbone in 3D, each tube's extent in its own colour.
 
     Tube $i$ is drawn from $s = 0$ to its tip (`solution.present`), the outer tubes
@@ -83,10 +92,30 @@ def plot_backbone(solution, ax=None, *, tube_names=None, frame: bool = True, tit
     - `tube_names`: labels for the legend (default "tube 1", ...).
     - `frame`: also draw the tip frame's body axes (x red, y green, z blue).
     - `title`: the Axes title.
+    - `tip_force`: `(3,)` the tip force the solution was solved with (N, world frame), drawn
+      as an arrow from the tip along the force (a `Solution` does not store its loads).
+    - `force_scale`: the arrow's length per newton, mm/N. Default: whatever makes it a
+      quarter of the backbone's largest extent, so that any force reads clearly (the
+      legend gives its magnitude).
 
     **Returns:** the Axes.
     """
     position = _single(solution, "plot_backbone") * 1e3
+    arrow = None
+    if tip_force is not None:
+        force = np.asarray(tip_force, dtype=float)
+        if force.shape != (3,) or not np.all(np.isfinite(force)):
+            raise ValueError(
+                "plot_backbone: `tip_force` must be a finite (3,) vector (N, world frame); "
+                f"got {np.asarray(tip_force).tolist()!r}."
+            )
+        magnitude = float(np.linalg.norm(force))
+        if force_scale is None:
+            extent = float(np.ptp(np.concatenate([position, np.zeros((1, 3))]), axis=0).max())
+            force_scale = 0.25 * max(extent, 1.0) / magnitude if magnitude > 0 else 0.0
+        elif not float(force_scale) > 0:
+            raise ValueError(f"plot_backbone: `force_scale` (mm/N) must be > 0; got {force_scale}.")
+        arrow = float(force_scale) * force  # mm
     present = np.asarray(solution.present)
     n = present.shape[1]
     names = tube_names if tube_names is not None else [f"tube {i + 1}" for i in range(n)]
@@ -102,11 +131,19 @@ def plot_backbone(solution, ax=None, *, tube_names=None, frame: bool = True, tit
         size = 0.12 * float(np.ptp(position, axis=0).max() or 1.0)
         for axis, colour in zip(range(3), ("r", "g", "b")):
             ax.quiver(*position[-1], *(size * rotation[:, axis]), color=colour, linewidth=1)
+    handles, labels = [lines[i] for i in range(n)] + [base], list(names) + ["s = 0"]
+    shown = [position, np.zeros((1, 3))]
+    if arrow is not None and np.any(arrow):
+        handles.append(
+            ax.quiver(*position[-1], *arrow, color="k", linewidth=1.5, arrow_length_ratio=0.2)
+        )
+        labels.append(f"tip force {magnitude:.3g} N")
+        shown.append(position[-1] + arrow[None])
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")
     ax.set_zlabel("z (mm)")
-    _equal_3d(ax, np.concatenate([position, np.zeros((1, 3))]))
-    ax.legend([lines[i] for i in range(n)] + [base], list(names) + ["s = 0"], loc="upper left")
+    _equal_3d(ax, np.concatenate(shown))
+    ax.legend(handles, labels, loc="upper left")
     if title is not None:
         ax.set_title(title)
     return ax

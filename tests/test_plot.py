@@ -55,6 +55,39 @@ def test_plot_backbone_draws_each_tube_to_its_tip(staggered, tmp_path):
     assert [t.get_text() for t in ax.get_legend().get_texts()] == ["a", "b", "c", "s = 0"]
 
 
+def test_plot_backbone_draws_the_tip_force_as_an_arrow(staggered, tmp_path):
+    # The arrow only needs the tip: an unloaded solution serves (no loaded compilation).
+    force = np.array([0.0, 0.03, -0.04])  # 0.05 N
+    ax = cj.plot_backbone(staggered, tip_force=force)
+    assert_png(ax, tmp_path / "force.png")
+    assert ax.get_legend().get_texts()[-1].get_text() == "tip force 0.05 N"
+    tip = np.asarray(staggered.tip_position) * 1e3
+    points = np.concatenate([np.asarray(staggered.position) * 1e3, np.zeros((1, 3))])
+    extent = np.ptp(points, axis=0)
+
+    def shaft(ax):
+        # The last quiver is the force; its first segment is the shaft, head end first
+        # (Line3DCollection keeps the 3D segments in `_segments3d`).
+        end, start = np.asarray(ax.collections[-1]._segments3d)[0]
+        return start, end - start
+
+    start, arrow = shaft(ax)
+    assert_close("arrow start (mm)", start, tip, atol=1e-9)
+    # By default a quarter of the backbone's largest extent, along the force.
+    assert_close("arrow (mm)", arrow, 0.25 * extent.max() * force / 0.05, atol=1e-9)
+    # With a scale in mm/N; the equal-scaled view includes the arrow's head.
+    ax = cj.plot_backbone(staggered, tip_force=force, force_scale=2000.0)
+    _, arrow = shaft(ax)
+    assert_close("scaled arrow (mm)", arrow, 2000.0 * force, atol=1e-9)
+    head = tip + arrow
+    for axis, (low, high) in zip(head, (ax.get_xlim(), ax.get_ylim(), ax.get_zlim())):
+        assert low <= axis <= high
+    with pytest.raises(ValueError, match="tip_force"):
+        cj.plot_backbone(staggered, tip_force=[1.0, 0.0])
+    with pytest.raises(ValueError, match="force_scale"):
+        cj.plot_backbone(staggered, tip_force=force, force_scale=-1.0)
+
+
 def test_plot_twist_starts_at_the_base_twist(paper_robot, tmp_path):
     sol = cj.solve(paper_robot, cj.examples.PAPER_FIG3_ROTATION)
     fig, (left, right) = plt.subplots(1, 2)
