@@ -13,6 +13,7 @@ inner_diameter_mm = 0.80
 youngs_modulus_gpa = 65
 poisson_ratio = 0.32          # or shear_modulus_gpa
 length_mm = 250               # base to tip
+density_kg_m3 = 6450          # optional; needed for gravity
 precurvature = { kind = "arc", start_mm = 190, curvature_per_m = 25 }
 
 [actuation]
@@ -57,6 +58,7 @@ _TUBE_KEYS = (
     "shear_modulus_gpa",
     "length_mm",
     "precurvature",
+    "density_kg_m3",
 )
 _ACTUATION_KEYS = ("rotation_deg", "translation_mm")
 _PRECURVATURE_KEYS = {
@@ -360,6 +362,8 @@ def _tube(index, table, problems) -> tuple[Tube | None, str, dict]:
             lambda x: None if -1.0 < x <= 0.5 else "outside (-1, 0.5]",
         ),
         "length_mm": ("a positive length in mm, base to tip", _positive),
+        # Optional: only gravity needs it (`solve(..., gravity=...)` names the tubes without).
+        "density_kg_m3": ("a positive density in kg/m^3 (nitinol: about 6450)", _positive),
     }
     for key, (expected, check) in specs.items():
         if key in table:
@@ -389,6 +393,7 @@ def _tube(index, table, problems) -> tuple[Tube | None, str, dict]:
             youngs_modulus=values["youngs_modulus_gpa"] * 1e9,
             length=values["length_mm"] * 1e-3,
             precurvature=precurvature,
+            density=values.get("density_kg_m3"),
             **material,
         )
     except ValueError as error:  # a check of Tube's own that the file checks missed

@@ -135,6 +135,17 @@ def test_default_actuation_is_zero_and_kinds_parse(tmp_path):
     assert f.name is None and f.tube_names == ("inner", "outer")
 
 
+def test_density_is_optional_and_read_in_kg_per_cubic_metre(tmp_path):
+    # Only gravity needs it: `solve(..., gravity=...)` asks for `density_kg_m3` by name.
+    f = cj.load_robot(write(tmp_path, two_tubes(extra_inner="density_kg_m3 = 6450\n")))
+    assert_close("density", f.robot.tubes[0].density, 6450.0, atol=0)
+    assert f.robot.tubes[1].density is None
+    with pytest.raises(ValueError, match="tube 2 has none"):
+        cj.solve(f.robot, np.zeros(2), gravity=np.array([0.0, -9.81, 0.0]))
+    message, _ = problems_of(write(tmp_path, two_tubes(extra="density_kg_m3 = -1\n")))
+    assert 'tube 2 ("outer"): `density_kg_m3`' in message and "positive density" in message
+
+
 # -- errors: each names the file, the tube and the field, and says what is expected --
 
 
