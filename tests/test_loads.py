@@ -110,7 +110,6 @@ def test_small_tip_force_is_the_linear_cantilever(bundle):
     F = 1e-3  # deflection 4e-4 of the span
     sol = solve(robot, [0.0, 1.0, -2.0], translation, f=[F, 0.0, 0.0])
     assert_close("tip x", sol.tip_position[0], F * 0.1**3 / (3 * EI), atol=0, rtol=1e-5)
-    # The tip rotates about +y by F L^2 / (2 EI).
     # The tip's rotation-minimising frame F = R Rz(-psi_1) turns about +y by F L^2 / (2 EI).
     frame = np.asarray(sol.tip_rotation) @ rotation_z(-float(sol.twist[-1, 0]))
     expected = [0.0, F * 0.1**2 / (2 * EI), 0.0]
