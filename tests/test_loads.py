@@ -96,7 +96,7 @@ def test_cantilever_under_its_own_weight(bundle):
     EI, weight = bundle_properties(robot)
     sol = solve(robot, [0.4, -1.0, 2.0], translation, g=[0.0, -G, 0.0])
     expected = -G * weight * 0.1**4 / (8 * EI)
-    assert_close("tip y", sol.tip_position[1], expected, atol=0, rtol=1e-5)  # measured 1.4e-6
+    assert_close("tip y", sol.tip_position[1], expected, atol=0, rtol=1e-5)  # measured 4e-7
     assert_close("tip x", sol.tip_position[0], 0.0, atol=1e-15)
     # Euler-Bernoulli along the whole span: y(s) = q s^2 (6 L^2 - 4 L s + s^2) / (24 EI)
     s = np.asarray(sol.s)
@@ -124,7 +124,7 @@ def test_large_tip_force_is_the_elliptic_elastica(bundle, load):
     F = load * EI / 0.1**2
     sol = solve(robot, [0.0, 0.0, 0.0], translation, f=[0.0, -F, 0.0])
     dx, dz = elliptic_elastica(EI, 0.1, F)
-    # Measured: 3e-9 m (F L^2/EI = 2), 3e-8 m (6) with the default steps.
+    # Measured: 5e-12 m (F L^2/EI = 2), 3e-10 m (6) with the default steps.
     assert_close("tip", sol.tip_position, [0.0, -dx, 0.1 + dz], atol=1e-7)
 
 
@@ -137,7 +137,7 @@ def test_oblique_tip_force_is_the_planar_elastica(bundle, axial):
     scale = EI / 0.1**2
     sol = solve(robot, [0.5, 0.0, 0.0], translation, f=[3 * scale, 0.0, axial * scale])
     dx, dz = baselines.planar_elastica_cantilever(EI, 0.1, 3 * scale, axial * scale)
-    assert_close("tip", sol.tip_position, [dx, 0.0, 0.1 + dz], atol=1e-7)
+    assert_close("tip", sol.tip_position, [dx, 0.0, 0.1 + dz], atol=1e-7)  # measured 1e-10
 
 
 @pytest.mark.xfail(
@@ -239,7 +239,8 @@ def test_scipy_on_the_same_equations(robot, config):
         tol=1e-11,
     )
     assert ref["success"] and sol.converged
-    # Measured: tip <= 1e-10 m, torques and base moment <= 1e-12 N m.
+    # Measured: tip <= 4e-11 m, rotation <= 4e-9, torques and base moment <= 1e-11 N m,
+    # energy 1e-9 relative.
     assert_close("tip_position", sol.tip_position, ref["tip_position"], atol=1e-6)
     assert_close("tip_rotation", sol.tip_rotation, ref["tip_rotation"], atol=1e-6)
     assert_close("base_torque", sol.base_torque, ref["base_torque"], atol=1e-8)
@@ -382,7 +383,7 @@ def test_compliance_is_the_derivative_of_the_tip_pose(robot):
     for block, rows, cols in (("C_pf", 0, 0), ("C_pl", 0, 3), ("C_tf", 3, 0), ("C_tl", 3, 3)):
         actual = C[rows : rows + 3, cols : cols + 3]
         expected = fd[rows : rows + 3, cols : cols + 3]
-        # measured: 2e-8 of the largest entry of each block
+        # measured: 3e-8 (C_pf, C_tf) to 3e-7 (C_pl, C_tl) of the largest entry of each block
         assert_close(block, actual, expected, atol=1e-6 * np.max(np.abs(expected)))
     # A dead tip moment has no potential, so with one the matrix need not be symmetric (here
     # C_pf is asymmetric by 4e-3 of its largest entry). Without one, the tip force and the
@@ -395,7 +396,7 @@ def test_compliance_is_the_derivative_of_the_tip_pose(robot):
         gravity=as_array(g), return_solution=True,
     )
     C = np.asarray(C)
-    assert_close("C - C^T", C - C.T, np.zeros((6, 6)), atol=1e-7 * np.max(np.abs(C)))  # 5e-9
+    assert_close("C - C^T", C - C.T, np.zeros((6, 6)), atol=1e-7 * np.max(np.abs(C)))  # 2e-9
     assert sol.stable and np.all(np.linalg.eigvalsh(0.5 * (C + C.T)) > 0)
 
 
