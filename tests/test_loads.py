@@ -613,7 +613,7 @@ def test_compression_destabilises_the_tubes_at_pi_at_the_closed_form_load(pair):
     # Euler load, 18.2 N).
     unloaded = solve_pair(pair, ZERO)
     closed_form = np.cos(np.sqrt(pair["lam"]) * 0.1)  # the unloaded margin at pi
-    assert_close("margin at zero load", unloaded.stability_margin, closed_form, atol=1e-6)
+    assert_close("margin at zero load", unloaded.stability_margin, closed_form, atol=1e-6)  # 6e-8
     critical = pair["critical"]
     # The margin's zero, from the cubic through four loads around it (not a root finder: at
     # the fold itself Newton's Jacobian is singular).
@@ -621,7 +621,7 @@ def test_compression_destabilises_the_tubes_at_pi_at_the_closed_form_load(pair):
     margins = [float(solve_pair(pair, [0.0, 0.0, -P]).stability_margin) for P in loads]
     roots = np.roots(np.polyfit(loads / critical - 1, margins, 3))
     found = critical * (1 + roots[np.argmin(np.abs(roots))].real)
-    assert found == pytest.approx(critical, rel=1e-4)  # measured 1e-7
+    assert found == pytest.approx(critical, rel=1e-4)  # measured 7e-7
     below = solve_pair(pair, [0.0, 0.0, -0.99 * critical])
     above = solve_pair(pair, [0.0, 0.0, -1.01 * critical])
     assert below.stable and not above.stable
