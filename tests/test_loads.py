@@ -421,19 +421,24 @@ def test_jacfwd_of_solve_in_the_tip_force_and_gravity(robot):
         return solve(robot, a, b, f, l, g).tip_position
 
     Jf, Jg = jax.jacfwd(tip, argnums=(0, 1))(as_array(f), as_array(g))
-    assert_close("d tip / d f", Jf, _tip_position_fd(robot, a, b, f, l, g, "f", 1e-4), atol=1e-9)
-    assert_close("d tip / d g", Jg, _tip_position_fd(robot, a, b, f, l, g, "g", 1e-2), atol=1e-10)
+    # Central differences with steps of 1e-4 N and 1e-2 m/s^2: O(h^2) ~ 1e-7 of the entries.
+    for name, J, fd in (
+        ("d tip / d f", Jf, _tip_position_fd(robot, a, b, f, l, g, "f", 1e-4)),
+        ("d tip / d g", Jg, _tip_position_fd(robot, a, b, f, l, g, "g", 1e-2)),
+    ):
+        assert_close(name, J, fd, atol=1e-6 * np.max(np.abs(fd)))
 
 
 @pytest.mark.slow  # ~100-140 s of compilation each
 def test_jacrev_and_grad_of_solve_in_the_tip_force_and_gravity(robot):
     a, b, f, l, g = (np.asarray(v, float) for v in CONFIGS[0])
     Jf = jax.jacrev(lambda f: solve(robot, a, b, f, l, g).tip_position)(as_array(f))
-    assert_close("d tip / d f", Jf, _tip_position_fd(robot, a, b, f, l, g, "f", 1e-4), atol=1e-9)
+    fd = _tip_position_fd(robot, a, b, f, l, g, "f", 1e-4)
+    assert_close("d tip / d f", Jf, fd, atol=1e-6 * np.max(np.abs(fd)))
     w = np.array([0.2, -1.0, 0.5])
     grad = jax.grad(lambda g: solve(robot, a, b, f, l, g).tip_position @ w)(as_array(g))
     fd = w @ _tip_position_fd(robot, a, b, f, l, g, "g", 1e-2)
-    assert_close("grad of w . tip in g", grad, fd, atol=1e-10)
+    assert_close("grad of w . tip in g", grad, fd, atol=1e-6 * np.max(np.abs(fd)))
 
 
 # --- Input validation -----------------------------------------------------------------
