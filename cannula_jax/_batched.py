@@ -33,7 +33,7 @@ from ._robot import Robot
 from ._search import lanes as run_lanes
 from ._shooting import shoot
 from ._solution import RESULTS
-from ._solve import PRIMARY_STARTS, check_branch, default_tolerance, outcome, prepare
+from ._solve import LOAD_STEPS, PRIMARY_STARTS, check_branch, default_tolerance, outcome, prepare
 from ._vector_field import Field, rotation_z
 
 
@@ -140,8 +140,8 @@ def _chunk(robot, rotations, translations, loads, guesses, real, integrator, opt
         load = None if loads is None else jax.tree.map(lambda v: v[e], loads)
         return Field(robot, trans[e], load)
 
-    def problem(e):
-        return field_of(e), rot[e], jax.tree.map(lambda v: v[e], secs)
+    def problem(e, scale=1.0):
+        return field_of(e).scaled(scale), rot[e], jax.tree.map(lambda v: v[e], secs)
 
     def starts(e):
         field, rotation, sec = problem(e)
@@ -165,6 +165,7 @@ def _chunk(robot, rotations, translations, loads, guesses, real, integrator, opt
         warm=warm,
         branch=branch,
         primary_slots=slots,
+        continuation=LOAD_STEPS if loads is not None and slots else 0,
         integrator=integrator,
         substeps=substeps,
         rtol=rtol,

@@ -43,6 +43,7 @@ def lanes(
     warm: bool,
     branch: str,
     primary_slots: int,
+    continuation: int = 0,
     integrator,
     substeps,
     rtol,
@@ -54,9 +55,14 @@ def lanes(
 ):
     """Run the branch choice for `N` configurations on `lanes` lanes.
 
-    - `problem(e)`: `(field, rotation, secs)` of configuration `e` (a traced index).
+    - `problem(e, scale)`: `(field, rotation, secs)` of configuration `e` (a traced
+      index) with its loads scaled by `scale`.
     - `table`: `(N, starts, unknowns)` guesses; `primary`: `(N,)` how many of the
       `primary_slots` lumped-model rows are real (they follow the warm row if `warm`).
+    - `continuation`: with loads, the number of load steps of the continuation block: the
+      primary rows again, each solved at loads scaled by `1/continuation, 2/continuation,
+      ..., 1` in turn (each step from the last), tried when no direct start is stable (Newton
+      from scratch diverges under large loads). 0: no such block.
     - `valid`: `(N,)` which configurations to solve at all.
 
     Returns per configuration: the unknowns chosen, whether any start converged, whether
@@ -71,11 +77,27 @@ def lanes(
     def fetch(slot):
         return jnp.where(slot < todo, order[jnp.minimum(slot, N - 1)], N)
 
-    def guess(e, j):
-        return table[jnp.minimum(e, N - 1), jnp.minimum(j, K - 1)]
+    # Starts j: [warm] + direct primaries + (continued primaries) + fallbacks. A continued
+    # start is table row j - primary_slots solved in `continuation` load steps; the table
+    # has no rows of its own for them.
+    P = primary_slots
+    C = P if continuation else 0
+    first_continued = W + P
+    first_fallback = W + P + C
 
-    def step_one(e, x):
-        field, rotation, secs = problem(e)
+    def row(j):
+        continued = (j >= first_continued) & (j < first_fallback)
+        return jnp.where(continued, j - P, jnp.where(j >= first_fallback, j - C, j))
+
+    def guess(e, j):
+        return table[jnp.minimum(e, N - 1), jnp.minimum(row(j), K - 1)]
+
+    def load_scale(j, t):
+        continued = (j >= first_continued) & (j < first_fallback)
+        return jnp.where(continued, (t + 1) / max(continuation, 1), 1.0).astype(dtype)
+
+    def step_one(e, x, scale):
+        field, rotation, secs = problem(e, scale)
         return newton_step(field, rotation, x, secs, integrator, substeps, rtol, atol, active)
 
     step = jax.vmap(step_one)
@@ -86,6 +108,7 @@ def lanes(
     lane = dict(
         e=e0,
         j=zero_i,
+        t=zero_i,  # load step of a continued row
         it=zero_i,
         x=jax.vmap(guess)(e0, zero_i),
         best=jnp.zeros((lanes, k), dtype),
@@ -111,11 +134,15 @@ def lanes(
         e = lane["e"]
         busy = e < N
         ec = jnp.minimum(e, N - 1)
-        new, small, finite, margin, energy = step(ec, lane["x"])
+        j, t = lane["j"], lane["t"]
+        new, small, finite, margin, energy = step(ec, lane["x"], load_scale(j, t))
         it = lane["it"] + 1
         count = lane["count"] + busy
         converged = small & finite
-        job_end = busy & (converged | ~finite | (it >= max_steps))
+        continued = (j >= first_continued) & (j < first_fallback)
+        # A converged load step before the last goes on to the next, from where it is.
+        next_load = busy & converged & continued & (t < continuation - 1)
+        job_end = busy & ~next_load & (converged | ~finite | (it >= max_steps))
         got = job_end & converged
         stable = got & (margin > 0)
         scale = 1.0 + jnp.maximum(
@@ -129,18 +156,17 @@ def lanes(
         best = jnp.where(keep[:, None], new, lane["best"])
         best_energy = jnp.where(keep, energy, lane["energy"])
         kind = jnp.where(lower, 2, jnp.where(first, 1, lane["kind"]))
-        start = jnp.where(keep, lane["j"], lane["start"])
-        j = lane["j"]
+        start = jnp.where(keep, j, lane["start"])
         c = primary[ec]
         last_primary = W + c - 1
+        last_continued = first_continued + c - 1
         if branch == "nearest":
             done = job_end
         else:
-            in_primaries = j <= last_primary
             done_warm = (W == 1) & (j == 0) & stable
-            done_primaries = (j == last_primary) & (kind == 2)
-            done_fallback = ~in_primaries & (stable | (j >= K - 1))
-            done = job_end & (done_warm | done_primaries | done_fallback)
+            done_block = ((j == last_primary) | (C > 0) & (j == last_continued)) & (kind == 2)
+            done_fallback = (j >= first_fallback) & (stable | (j >= K + C - 1))
+            done = job_end & (done_warm | done_block | done_fallback)
         index = jnp.where(done, e, N)
         record = dict(
             best=record["best"].at[index].set(best, mode="drop"),
@@ -154,15 +180,18 @@ def lanes(
         free = done | ~busy
         slot = next_slot + jnp.cumsum(free) - 1
         e = jnp.where(free, fetch(slot), e)
-        following = jnp.where(j == last_primary, W + primary_slots, j + 1)
+        following = jnp.where(j == last_primary, first_continued, j + 1)
+        following = jnp.where((C > 0) & (j == last_continued), first_fallback, following)
         j = jnp.where(free, 0, jnp.where(job_end, following, j))
+        t = jnp.where(free | job_end, 0, jnp.where(next_load, t + 1, t))
         restart = free | job_end
         x = jnp.where(restart[:, None], jax.vmap(guess)(e, j), new)
         reset = lambda value, fresh: jnp.where(free, fresh, value)  # noqa: E731
         lane = dict(
             e=e,
             j=j,
-            it=jnp.where(restart, 0, it),
+            t=t,
+            it=jnp.where(restart | next_load, 0, it),
             x=x,
             best=best,
             energy=reset(best_energy, jnp.inf),

@@ -28,6 +28,8 @@ from ._vector_field import Field, rotation_z
 
 #: Lumped-model minima tried as starts by the branch choice (see `_guess`).
 PRIMARY_STARTS = 4
+#: Load steps of the loaded search's continuation block (see `_search`).
+LOAD_STEPS = 10
 
 
 def default_tolerance(dtype) -> float:
@@ -104,13 +106,14 @@ def _search(inputs):
         if options.warm:
             table = jnp.concatenate([guess[None], table])
     found = lanes(
-        lambda e: (field, rotation, secs),
+        lambda e, scale: (field.scaled(scale), rotation, secs),
         table[None],
         primary[None],
         (actuation_ok & parameters_ok)[None],
         warm=options.warm,
         branch=options.branch,
         primary_slots=slots,
+        continuation=LOAD_STEPS if field.loaded and slots else 0,
         integrator=integrator,
         substeps=substeps,
         rtol=options.rtol,

@@ -117,6 +117,12 @@ class Field(eqx.Module):
     def n(self) -> int:
         return self.robot.num_tubes
 
+    def scaled(self, scale) -> "Field":
+        """The same field with every load multiplied by `scale` (load continuation)."""
+        if self.loads is None:
+            return self
+        return eqx.tree_at(lambda f: f.loads, self, jax.tree.map(lambda v: v * scale, self.loads))
+
     @property
     def loaded(self) -> bool:
         return self.loads is not None

@@ -140,14 +140,8 @@ def test_oblique_tip_force_is_the_planar_elastica(bundle, axial):
     assert_close("tip", sol.tip_position, [dx, 0.0, 0.1 + dz], atol=1e-7)  # measured 1e-10
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=cj.ConvergenceError,
-    reason="BUG: from scratch, the loaded Newton starts with a zero base bending moment and "
-    "takes undamped steps; past F L^2 / EI ~ 3 it often diverges from every start (here "
-    "F L^2/EI = 3 across and 2 along; 10 across fails after 520 steps). A warm start from a "
-    "smaller load converges in a few steps.",
-)
+# From scratch, Newton at the full load diverges here (F L^2/EI = 3 across and 2 along);
+# the search then follows the load up from zero (`_search`'s continuation block).
 def test_a_large_oblique_tip_force_is_solved_from_scratch(bundle):
     robot, translation = bundle
     EI, _ = bundle_properties(robot)
