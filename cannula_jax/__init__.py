@@ -8,6 +8,11 @@ translations. Units are SI; tubes are listed innermost first.
 
 from . import examples as examples
 from ._batched import BatchSolution as BatchSolution, solve_batch as solve_batch
+from ._calibrate import (
+    Calibration as Calibration,
+    IdentifiabilityWarning as IdentifiabilityWarning,
+    calibrate as calibrate,
+)
 from ._equilibria import (
     SnapCheck as SnapCheck,
     equilibria as equilibria,
@@ -38,6 +43,7 @@ from ._precurvature import (
     Piecewise as Piecewise,
     Straight as Straight,
 )
+from ._registration import Registration as Registration
 from ._robot import NestingWarning as NestingWarning, Robot as Robot
 from ._robot_file import (
     RobotFile as RobotFile,
