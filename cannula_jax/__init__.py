@@ -31,9 +31,16 @@ from ._integrator import (
 from ._jacobian import tip_jacobian as tip_jacobian
 from ._plot import (
     plot_backbone as plot_backbone,
+    plot_calibration as plot_calibration,
     plot_sweep as plot_sweep,
     plot_twist as plot_twist,
     plot_workspace as plot_workspace,
+)
+from ._measurements import (
+    MeasurementFileError as MeasurementFileError,
+    Measurements as Measurements,
+    load_measurements as load_measurements,
+    save_measurements as save_measurements,
 )
 from ._precurvature import (
     AbstractPrecurvature as AbstractPrecurvature,
@@ -50,6 +57,8 @@ from ._robot_file import (
     RobotFileError as RobotFileError,
     load_robot as load_robot,
     robot_from_dict as robot_from_dict,
+    robot_to_dict as robot_to_dict,
+    save_robot as save_robot,
 )
 from ._sampling import (
     actuation_from_unit as actuation_from_unit,

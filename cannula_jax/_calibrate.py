@@ -142,6 +142,13 @@ def _take(tree, index):
     return jax.tree.map(lambda x: x[index], tree)
 
 
+def _canonical(tree):
+    """The same values as plain NumPy arrays. A compiled function is looked up by the
+    types of its arguments, weak types and all: arrays that reach it from different places
+    (a function's output, `jnp.full`, an index) must look alike, or it compiles again."""
+    return jax.tree.map(lambda x: np.asarray(x) if isinstance(x, jax.Array) else x, tree)
+
+
 def solve_measurements(
     model: Model, rotations, translations, options: dict, path: bool, carry=None
 ) -> Solution:
@@ -164,7 +171,9 @@ def solve_measurements(
     for start in range(0, padded, CHUNK):
         a = jnp.asarray(rotations[start : start + CHUNK], dtype)
         b = jnp.asarray(translations[start : start + CHUNK], dtype)
-        out = _solve_chunk(model, a, b, carry if path else None, options)
+        out = _solve_chunk(
+            _canonical(model), a, b, _canonical(carry) if path else None, options
+        )
         if path:
             carry = _take(out, -1)
         pieces.append(out)
@@ -295,7 +304,9 @@ def _least_squares_function(x, args):
     return _with_jacobian(x, r, J), (solutions, r, J)
 
 
-def _print_iteration(k, rms_mm, accepted):
+def _print_iteration(verbose, k, rms_mm, accepted):
+    if not verbose:
+        return
     print(
         f"calibrate: iteration {int(k):3d}  RMS {float(rms_mm):.5f} mm"
         + ("" if bool(accepted) else "  (step rejected; more damping)")
@@ -308,7 +319,7 @@ _MAX_REJECTIONS = 10
 
 
 @eqx.filter_jit
-def _fit(problem: _Problem, warm, solver, max_iterations, verbose: bool):
+def _fit(problem: _Problem, warm, solver, max_iterations, verbose):
     """Levenberg--Marquardt in `x` (z = origin + step x, from x = 0), each evaluation
     warm-started from the equilibria of the last accepted iterate. One `lax.while_loop`
     over optimistix's own steps."""
@@ -346,9 +357,9 @@ def _fit(problem: _Problem, warm, solver, max_iterations, verbose: bool):
         # its residuals and Jacobian are those at the iterate.
         solutions, r, _ = state.aux
         accepted = (k == 0) | jnp.any(x_new != x)
-        if verbose:
-            rms = jnp.sqrt(jnp.sum(r**2) / points)
-            jax.debug.callback(_print_iteration, k + 1, rms, accepted, ordered=True)
+        # `verbose` is traced, so that a quiet and a verbose fit share one compilation.
+        rms = jnp.sqrt(jnp.sum(r**2) / points)
+        jax.debug.callback(_print_iteration, verbose, k + 1, rms, accepted, ordered=True)
         rejections = jnp.where(accepted, 0, rejections + 1)
         dynamic = eqx.partition(state, eqx.is_array)[0]
         cost = 0.5 * jnp.sum(r**2)
@@ -371,8 +382,12 @@ def _fit(problem: _Problem, warm, solver, max_iterations, verbose: bool):
     return z, solutions, r, J, k, terminated | (rejections >= _MAX_REJECTIONS), result
 
 
-@eqx.filter_jit
 def _observe(problem: _Problem, z, solutions):
+    return _observe_jit(*_canonical((problem, z, solutions)))
+
+
+@eqx.filter_jit
+def _observe_jit(problem: _Problem, z, solutions):
     model = problem.model(z)
     predicted, frames = problem.observe(model, solutions)
     return predicted, frames, problem.registration(model), model
@@ -401,7 +416,8 @@ class Calibration(eqx.Module):
       physical values (NaN rows and columns where not identifiable).
     - `singular_values`: of $J$ (mm per unit of the scaled parameters), largest first.
     - `sigma`: $\hat\sigma$, the residual scale, m.
-    - `residuals`: `(m, 3)` measured minus predicted tracked points, tracker frame, m
+    - `measured`, `predicted`: `(m, 3)` the measured and the fitted model's tracked points,
+      tracker frame, m. `residuals`: `(m, 3)` their difference, measured minus predicted
       (unweighted). `errors`: `(m,)` their norms. `orientation_errors`: `(m,)` angle
       between measured and predicted tip frames, rad (when orientations were given).
     - `rms_error`, `max_error`: $\sqrt{\tfrac1m \sum_j \|e_j\|^2}$ and $\max_j \|e_j\|$
@@ -433,6 +449,8 @@ class Calibration(eqx.Module):
     correlation: np.ndarray
     singular_values: np.ndarray
     sigma: float
+    measured: np.ndarray
+    predicted: np.ndarray
     residuals: np.ndarray
     errors: np.ndarray
     orientation_errors: np.ndarray | None
@@ -518,7 +536,8 @@ class Calibration(eqx.Module):
         ):
             fitted = f"{v:>12.{digits}g}" if ok else f"{'n/a':>12}"
             error = f"{se:>10.2g}" if ok else "not identifiable"
-            lines.append(f"{name:<{width}}  {unit or '-':<6}  {v0:>12.{digits}g}  {fitted}  {error}")
+            initial = f"{v0:>12.{digits}g}"
+            lines.append(f"{name:<{width}}  {unit or '-':<6}  {initial}  {fitted}  {error}")
         lines.append(
             f"RMS error {1e3 * self.rms_error:.4f} mm (initial {1e3 * self.initial_rms_error:.4f}"
             f" mm), max {1e3 * self.max_error:.4f} mm over {int(np.sum(self.used))} points; "
@@ -941,7 +960,9 @@ def calibrate(
     # the same norm: optimistix damps with lambda I, so this makes the damping act like
     # Marquardt's diag(J^T J) (and a first lambda = 1 like Nielsen's 1e-2 max diag). One
     # evaluation of the same compiled fit; directions the data do not see keep unit scale.
-    _, _, _, J0, _, _, _ = _fit(problem, _take(held, rows), solver, jnp.asarray(1), False)
+    _, _, _, J0, _, _, _ = _fit(
+        _canonical(problem), _canonical(_take(held, rows)), solver, np.asarray(1), np.asarray(False)
+    )
     norms = np.linalg.norm(np.asarray(J0), axis=0)
     ok = norms > 1e-8 * max(norms.max(), 1e-300)
     step = np.where(ok, 10.0 / np.where(ok, norms, 1.0), 1.0)
@@ -954,7 +975,11 @@ def calibrate(
     while True:
         problem = eqx.tree_at(lambda p: p.origin, problem, z)
         z, solutions, r, J, k, terminated, result = _fit(
-            problem, _take(held, rows), solver, jnp.asarray(int(max_iterations)), bool(verbose)
+            _canonical(problem),
+            _canonical(_take(held, rows)),
+            solver,
+            np.asarray(int(max_iterations)),
+            np.asarray(bool(verbose)),
         )
         iterations += int(k)
         held = jax.tree.map(lambda a, f: a.at[rows].set(f), held, solutions)
@@ -1041,6 +1066,8 @@ def calibrate(
         correlation=stats["correlation"],
         singular_values=stats["singular_values"],
         sigma=float(stats["sigma"]),
+        measured=measured,
+        predicted=np.asarray(predicted),
         residuals=residuals,
         errors=errors,
         orientation_errors=orientation_errors,

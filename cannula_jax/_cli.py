@@ -6,7 +6,8 @@ User errors end with a message and a non-zero exit status, never a traceback:
 
 - 1: a bad robot file or an actuation that breaks a constraint (`click.ClickException`);
 - 2: a malformed command line (click's usage errors);
-- 3: the solver found no equilibrium (`solve`), or the target was not reached (`ik`).
+- 3: the solver found no equilibrium (`solve`), the target was not reached (`ik`), or the
+  fit did not converge (`calibrate`).
 """
 
 import contextlib
@@ -265,6 +266,7 @@ def cli():
     cannula solve ROBOT.toml --plot s.png    shape, tip and torques of your robot
     cannula workspace ROBOT.toml --samples 2000 --out ws.npz --plot ws.png
     cannula ik ROBOT.toml --target-mm 10,-40,120
+    cannula calibrate ROBOT.toml tips.csv --fit curvature --out fitted.toml
     """
     _enable_x64()
 
@@ -669,6 +671,352 @@ def sweep(robot_file, tube, from_deg, to_deg, points, back, as_json, plot):
             click.echo(f"picture saved to {plot}")
     if not all(record[name]["all_converged"] for name in results):
         click.echo("Error: no equilibrium found at some point of the path", err=True)
+        click.get_current_context().exit(NOT_FOUND)
+
+
+# --------------------------------------------------------------------------------------
+# calibrate
+
+#: How the CLI shows each quantity: (factor from SI, unit).
+_DISPLAY = {
+    "curvature": (1.0, "1/m"),
+    "straight_length": (1e3, "mm"),
+    "youngs_modulus": (1e-9, "GPa"),
+    "shear_modulus": (1e-9, "GPa"),
+    "poisson_ratio": (1.0, ""),
+    "density": (1.0, "kg/m^3"),
+    "rotation_offset": (180 / math.pi, "deg"),
+    "translation_offset": (1e3, "mm"),
+    "tip_offset": (1e3, "mm"),
+    "tip_mass": (1e3, "g"),
+    "registration_rotation": (180 / math.pi, "deg"),
+    "registration_translation": (1e3, "mm"),
+}
+
+
+def _display(name: str, unit: str) -> tuple[float, str]:
+    if not unit:  # a factor (shared quantity starting from different values) or custom
+        return 1.0, ""
+    return _DISPLAY.get(name.split(":")[0], (1.0, unit))
+
+
+def _load_measurements(path):
+    from ._measurements import MeasurementFileError, load_measurements
+
+    try:
+        return load_measurements(path)
+    except MeasurementFileError as error:
+        raise click.ClickException(str(error)) from None
+    except OSError as error:
+        raise click.ClickException(f"{path}: cannot read the measurements: {error}.") from None
+
+
+def _calibration_record(robot_file, measurements_path, cal, test) -> dict:
+    parameters = []
+    for name, unit, v0, v, se, ok in zip(
+        cal.names, cal.units, cal.initial_values, cal.values, cal.standard_errors,
+        cal.identifiable,
+    ):
+        scale, shown = _display(name, unit)
+        parameters.append(
+            dict(
+                name=name,
+                unit=shown,
+                initial=scale * v0,
+                fitted=scale * v if ok else None,
+                standard_error=scale * se if ok else None,
+                identifiable=bool(ok),
+            )
+        )
+    reg = cal.registration
+    record = {
+        "robot": robot_file.name,
+        "file": None if robot_file.path is None else str(robot_file.path),
+        "measurements": str(measurements_path),
+        "parameters": parameters,
+        "registration": {
+            "rotation_vector_deg": np.rad2deg(np.asarray(reg.rotation_vector)),
+            "rotation_matrix": np.asarray(reg.rotation),
+            "translation_mm": 1e3 * np.asarray(reg.translation),
+        },
+        "rotation_offset_deg": np.rad2deg(np.asarray(cal.rotation_offset)),
+        "translation_offset_mm": 1e3 * np.asarray(cal.translation_offset),
+        "tip_offset_mm": 1e3 * np.asarray(cal.tip_offset),
+        "train_points": int(np.sum(cal.used)),
+        "train_rms_mm": 1e3 * cal.rms_error,
+        "train_max_mm": 1e3 * cal.max_error,
+        "initial_rms_mm": 1e3 * cal.initial_rms_error,
+        "converged": cal.converged,
+        "message": cal.message,
+        "iterations": cal.num_iterations,
+        "branch_updates": cal.num_branch_updates,
+        "time_s": cal.time_s,
+    }
+    if test is not None:
+        errors = np.linalg.norm(test[0] - test[1], axis=1)
+        record["held_out_points"] = int(errors.size)
+        record["held_out_rms_mm"] = 1e3 * float(np.sqrt(np.nanmean(errors**2)))
+        record["held_out_max_mm"] = 1e3 * float(np.nanmax(errors))
+    return _jsonable(record)
+
+
+def _print_calibration(record: dict, notes: list[str]) -> None:
+    click.echo(
+        f"{record['robot'] or 'robot'}: calibrated on {record['train_points']} measurements "
+        f"from {record['measurements']}"
+    )
+    width = max(9, *(len(p["name"]) for p in record["parameters"]))
+    click.echo(f"{'parameter':<{width}}  {'unit':<6}  {'initial':>11}  {'fitted':>11}  {'± std. error':>12}")
+    for p in record["parameters"]:
+        if p["identifiable"]:
+            fitted = f"{p['fitted']:>11.5g}  {p['standard_error']:>12.2g}"
+        else:
+            fitted = f"{'n/a':>11}  {'not identifiable':>12}"
+        click.echo(f"{p['name']:<{width}}  {p['unit'] or '-':<6}  {p['initial']:>11.5g}  {fitted}")
+    reg = record["registration"]
+    click.echo(
+        "registration (robot base -> tracker): rotation vector ("
+        + ", ".join(f"{v:.4f}" for v in reg["rotation_vector_deg"])
+        + ") deg, translation ("
+        + ", ".join(f"{v:.3f}" for v in reg["translation_mm"])
+        + ") mm"
+    )
+    click.echo(
+        f"train RMS {record['train_rms_mm']:.4f} mm (max {record['train_max_mm']:.4f} mm; "
+        f"before the fit {record['initial_rms_mm']:.4f} mm)"
+    )
+    if "held_out_points" in record:
+        click.echo(
+            f"held-out RMS {record['held_out_rms_mm']:.4f} mm (max {record['held_out_max_mm']:.4f}"
+            f" mm) on {record['held_out_points']} measurements"
+        )
+    click.echo(
+        f"{record['message']}: {record['iterations']} iterations, {record['time_s']:.1f} s"
+    )
+    for note in notes:
+        click.echo(f"warning: {note}")
+
+
+def _save_calibration_picture(cal, test, title, path) -> None:
+    _use_agg()
+    import matplotlib.pyplot as plt
+
+    from ._plot import plot_calibration
+
+    fig = plt.figure(figsize=(12, 5))
+    plot_calibration(cal, fig.add_subplot(1, 2, 1, projection="3d"), kind="tips", held_out=test)
+    plot_calibration(cal, fig.add_subplot(1, 2, 2), kind="residuals", held_out=test)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+@cli.command()
+@_ROBOT
+@click.argument(
+    "measurements_file", metavar="MEASUREMENTS.csv", type=click.Path(exists=True, dir_okay=False)
+)
+@click.option(
+    "--fit",
+    "fit",
+    required=True,
+    metavar="NAMES",
+    help="What to fit, comma-separated: curvature, straight_length, youngs_modulus, "
+    "poisson_ratio (or shear_modulus), rotation_offset, translation_offset, tip_offset; "
+    "NAME:K for tube K only (1 = innermost), NAME:shared for one value for all tubes.",
+)
+@click.option(
+    "--registration/--no-registration",
+    default=True,
+    show_default=True,
+    help="Fit the rigid transform from the robot's base frame to the tracker's (else the "
+    "tracker measures in the robot's base frame).",
+)
+@click.option(
+    "--holdout",
+    type=click.FloatRange(min=0, max=1, max_open=True),
+    default=0.0,
+    show_default=True,
+    help="Fraction of the measurements held out of the fit and predicted: the last rows "
+    "along a path, a random choice (--seed) with --no-path.",
+)
+@click.option(
+    "--path/--no-path",
+    default=True,
+    show_default=True,
+    help="The rows are a path, in the order they were measured: solve them warm-started one "
+    "from the next (the branch the robot followed). --no-path: each on its own.",
+)
+@click.option(
+    "--orientation-weight",
+    type=click.FloatRange(min=0, min_open=True),
+    default=0.01,
+    show_default=True,
+    help="With quaternion columns: m of position error per rad of orientation error.",
+)
+@click.option(
+    "--max-iterations", type=click.IntRange(min=1), default=50, show_default=True,
+    help="Levenberg-Marquardt iterations at most.",
+)
+@click.option("--seed", type=int, default=0, show_default=True, help="For --holdout with --no-path.")
+@click.option(
+    "--out",
+    type=click.Path(dir_okay=False, writable=True),
+    required=True,
+    help="Where to write the fitted robot (TOML; the report as comments at its top).",
+)
+@click.option(
+    "--plot",
+    type=click.Path(dir_okay=False, writable=True),
+    help="Save measured against predicted tips and the residuals (PNG).",
+)
+@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
+@click.option("--verbose", is_flag=True, help="Print a line per iteration.")
+def calibrate(
+    robot_file,
+    measurements_file,
+    fit,
+    registration,
+    holdout,
+    path,
+    orientation_weight,
+    max_iterations,
+    seed,
+    out,
+    plot,
+    as_json,
+    verbose,
+):
+    """Fit the robot in ROBOT.toml to tip positions measured at known actuations.
+
+    MEASUREMENTS.csv has one row per measurement (in the order taken), columns
+    rotation_deg_1.., translation_mm_1.. (optional), x_mm, y_mm, z_mm, and optionally
+    qw, qx, qy, qz and weight (see the README, "Calibration"). For example:
+
+    \b
+    cannula calibrate robot.toml tips.csv --fit curvature,straight_length \\
+        --holdout 0.3 --out fitted.toml --plot fit.png
+
+    Prints each fitted value with its standard error, the train and held-out RMS, and
+    writes the fitted robot. Exit status: 0 on success, 1 for an invalid file or option,
+    3 when the fit did not converge (the files are written all the same).
+    """
+    import cannula_jax as cj
+
+    robot_file = _load(robot_file)
+    data = _load_measurements(measurements_file)
+    n = robot_file.robot.num_tubes
+    if data.num_tubes != n:
+        raise click.ClickException(
+            f"{measurements_file}: {data.num_tubes} rotation columns, but the robot in "
+            f"{robot_file.path} has {n} tubes."
+        )
+    translations = data.translations
+    if translations is None:
+        translations = np.broadcast_to(robot_file.translation, data.rotations.shape)
+    m = len(data)
+    held = int(round(holdout * m))
+    if held and m - held < 2:
+        raise click.BadParameter(
+            f"holding out {held} of {m} measurements leaves too few to fit.", param_hint="--holdout"
+        )
+    if path:
+        train, test = np.arange(m - held), np.arange(m - held, m)
+    else:
+        order = np.random.default_rng(seed).permutation(m)
+        test, train = np.sort(order[:held]), np.sort(order[held:])
+    names = [f for f in fit.replace(" ", "").split(",") if f]
+    notes = []
+    with warnings.catch_warnings(record=True) as caught:
+        # The command prints the library's warnings itself, after its table.
+        warnings.simplefilter("always")
+        try:
+            cal = cj.calibrate(
+                robot_file.robot,
+                data.rotations[train],
+                translations[train],
+                data.tip_positions[train],
+                fit=names,
+                registration=registration,
+                measured_tip_rotations=None
+                if data.tip_rotations is None
+                else data.tip_rotations[train],
+                orientation_weight=orientation_weight,
+                weights=None if data.weights is None else data.weights[train],
+                path=path,
+                max_iterations=max_iterations,
+                verbose=verbose,
+            )
+        except ValueError as error:
+            raise click.ClickException(str(error)) from None
+        prediction = None
+        if held:
+            predicted = cal.predict(data.rotations[test], translations[test])
+            prediction = (data.tip_positions[test], predicted)
+    for w in caught:
+        if issubclass(w.category, UserWarning):
+            notes.append(str(w.message))
+    record = _calibration_record(robot_file, measurements_file, cal, prediction)
+    if as_json:
+        _echo_json(record)
+    else:
+        _print_calibration(record, notes)
+    report = [
+        f"Calibrated by `cannula calibrate` from {measurements_file} "
+        f"({record['train_points']} measurements, fit: {', '.join(names)}).",
+        f"train RMS {record['train_rms_mm']:.4f} mm"
+        + (
+            f", held-out RMS {record['held_out_rms_mm']:.4f} mm"
+            if "held_out_points" in record
+            else ""
+        ),
+    ]
+    for p in record["parameters"]:
+        value = (
+            f"{p['fitted']:.6g} +- {p['standard_error']:.2g}" if p["identifiable"]
+            else "not identifiable"
+        )
+        report.append(f"{p['name']} = {value} {p['unit']}".rstrip())
+    report.append(
+        "registration (robot base -> tracker): rotation "
+        + json.dumps(np.round(np.asarray(cal.registration.rotation), 9).tolist())
+        + ", translation_mm "
+        + json.dumps(np.round(1e3 * np.asarray(cal.registration.translation), 6).tolist())
+    )
+    if np.any(np.asarray(cal.rotation_offset)) or np.any(np.asarray(cal.translation_offset)):
+        report.append(
+            "actuator offsets (added to the commands): rotation_deg "
+            + json.dumps(np.round(np.rad2deg(np.asarray(cal.rotation_offset)), 6).tolist())
+            + ", translation_mm "
+            + json.dumps(np.round(1e3 * np.asarray(cal.translation_offset), 6).tolist())
+        )
+    if np.any(np.asarray(cal.tip_offset)):
+        report.append(
+            "tracked point in the tip frame, mm: "
+            + json.dumps(np.round(1e3 * np.asarray(cal.tip_offset), 6).tolist())
+        )
+    from ._robot_file import save_robot
+
+    save_robot(
+        out,
+        cal.robot,
+        rotation=robot_file.rotation,
+        translation=robot_file.translation,
+        tube_names=robot_file.tube_names,
+        name=(robot_file.name or pathlib.Path(robot_file.path).stem) + " (calibrated)",
+        description=robot_file.description,
+        comment="\n".join(report),
+    )
+    if not as_json:
+        click.echo(f"fitted robot written to {out}")
+    if plot:
+        title = f"{robot_file.name or pathlib.Path(robot_file.path).stem}: calibration"
+        _save_calibration_picture(cal, prediction, title, plot)
+        if not as_json:
+            click.echo(f"picture saved to {plot}")
+    if not cal.converged:
+        click.echo(f"Error: the fit did not converge: {cal.message}", err=True)
         click.get_current_context().exit(NOT_FOUND)
 
 

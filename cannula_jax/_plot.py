@@ -261,3 +261,79 @@ def plot_sweep(
         title = f"{len(np.flatnonzero(snapped))} snap(s) along the path"
     ax.set_title(title)
     return ax
+
+
+# --------------------------------------------------------------------------------------
+# Calibration
+
+
+def plot_calibration(
+    calibration,
+    ax=None,
+    *,
+    kind: str = "tips",
+    held_out=None,
+    title=None,
+):
+    r"""Measured against predicted tips of a [`Calibration`][], or the residuals.
+
+    **Arguments:**
+
+    - `calibration`: what [`calibrate`][] returned.
+    - `ax`: a 3D Axes for `kind="tips"`, a 2D one for `"residuals"`; default a new figure.
+    - `kind`: `"tips"`: the measured points (dots) and the fitted model's (crosses), joined
+      by their residuals, tracker frame, mm. `"residuals"`: each measurement's error
+      $\|e_j\|$ in mm against its index, after the fit and (faint) before it.
+    - `held_out`: optional `(measured, predicted)`, two `(k, 3)` arrays in m (e.g. held-out
+      measurements and `calibration.predict(...)` there), drawn in another colour after the
+      fitted ones.
+    """
+    if kind not in ("tips", "residuals"):
+        raise ValueError(f"plot_calibration: `kind` must be 'tips' or 'residuals'; got {kind!r}.")
+    measured = 1e3 * np.asarray(calibration.measured)
+    predicted = 1e3 * np.asarray(calibration.predicted)
+    used = np.asarray(calibration.used)
+    extra = None
+    if held_out is not None:
+        extra = [1e3 * np.asarray(a, dtype=float).reshape(-1, 3) for a in held_out]
+        if extra[0].shape != extra[1].shape:
+            raise ValueError(
+                "plot_calibration: `held_out` must be (measured, predicted) of one shape (k, 3)."
+            )
+    if kind == "tips":
+        ax = _new_axes(ax, True, "plot_calibration")
+        groups = [("fitted", measured[used], predicted[used], _colour(0))]
+        if extra is not None:
+            groups.append(("held out", extra[0], extra[1], _colour(1)))
+        for label, meas, pred, colour in groups:
+            ax.scatter(*meas.T, s=10, color=colour, label=f"measured ({label})")
+            ax.scatter(*pred.T, s=14, marker="x", color="k", alpha=0.6)
+            for a, b in zip(meas, pred):
+                ax.plot(*np.stack([a, b]).T, color=colour, lw=0.6, alpha=0.6)
+        ax.scatter([], [], marker="x", color="k", label="predicted")
+        _equal_3d(ax, np.concatenate([g[1] for g in groups] + [g[2] for g in groups]))
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("y (mm)")
+        ax.set_zlabel("z (mm)")
+        ax.legend(loc="upper left", fontsize=8)
+        ax.set_title(title or "tracked tips, tracker frame")
+        return ax
+    ax = _new_axes(ax, False, "plot_calibration")
+    index = np.arange(measured.shape[0])
+    before = np.linalg.norm(1e3 * np.asarray(calibration.initial_residuals), axis=1)
+    after = np.linalg.norm(measured - predicted, axis=1)
+    ax.plot(index[used], before[used], ".", color="grey", alpha=0.4, label="before the fit")
+    ax.plot(index[used], after[used], ".", color=_colour(0), label="after the fit")
+    if extra is not None:
+        k = np.arange(extra[0].shape[0]) + measured.shape[0]
+        ax.plot(k, np.linalg.norm(extra[0] - extra[1], axis=1), ".", color=_colour(1),
+                label="held out")
+    rms = 1e3 * float(calibration.rms_error)
+    ax.axhline(rms, color=_colour(0), lw=0.8, ls="--", label=f"RMS {rms:.3g} mm")
+    ax.set_yscale("log")
+    ax.set_xlabel("measurement")
+    ax.set_ylabel("tip error (mm)")
+    ax.grid(True, alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(title or "residuals")
+    return ax

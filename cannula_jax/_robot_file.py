@@ -488,3 +488,162 @@ def _build(data: Mapping, source: str, path: pathlib.Path | None) -> RobotFile:
         description=data.get("description"),
         path=path,
     )
+
+
+# --------------------------------------------------------------------------------------
+# Writing
+
+
+def robot_to_dict(
+    robot: Robot,
+    *,
+    rotation=None,
+    translation=None,
+    tube_names=None,
+    name: str | None = None,
+    description: str | None = None,
+) -> dict[str, Any]:
+    """The dict a robot file parses to (mm, GPa, deg; the inverse of [`robot_from_dict`][]).
+
+    **Arguments:**
+
+    - `robot`: the [`Robot`][]; its precurvatures must be [`Straight`][], [`Arc`][],
+      [`Helix`][] or [`Piecewise`][] (a user-defined smooth precurvature has no file form).
+    - `rotation`, `translation`: an optional `[actuation]`, rad and m.
+    - `tube_names`, `name`, `description`: optional labels.
+
+    Tubes that could not physically nest get `idealised_nesting = true`.
+    """
+    if not isinstance(robot, Robot):
+        raise TypeError(f"robot_to_dict: `robot` must be a cj.Robot; got {type(robot).__name__}.")
+    n = robot.num_tubes
+    if tube_names is not None and len(tube_names) != n:
+        raise ValueError(f"robot_to_dict: `tube_names` needs {n} names; got {len(tube_names)}.")
+    mm = lambda x: 1e3 * float(x)  # noqa: E731
+    data: dict[str, Any] = {}
+    if name is not None:
+        data["name"] = str(name)
+    if description is not None:
+        data["description"] = str(description)
+    ods = [float(t.outer_diameter) for t in robot.tubes]
+    ids = [float(t.inner_diameter) for t in robot.tubes]
+    if any(ods[k] > ids[k + 1] for k in range(n - 1)):
+        data["idealised_nesting"] = True
+    tubes = []
+    for k, tube in enumerate(robot.tubes):
+        table: dict[str, Any] = {}
+        if tube_names is not None:
+            table["name"] = str(tube_names[k])
+        table["outer_diameter_mm"] = mm(tube.outer_diameter)
+        table["inner_diameter_mm"] = mm(tube.inner_diameter)
+        table["youngs_modulus_gpa"] = 1e-9 * float(tube.youngs_modulus)
+        if tube.poisson_ratio is not None:
+            table["poisson_ratio"] = float(tube.poisson_ratio)
+        else:
+            table["shear_modulus_gpa"] = 1e-9 * float(tube.shear_modulus_)
+        table["length_mm"] = mm(tube.length)
+        table["precurvature"] = _precurvature_table(tube.precurvature, k + 1)
+        tubes.append(table)
+    data["tube"] = tubes
+    if rotation is not None or translation is not None:
+        actuation = {}
+        if rotation is not None:
+            actuation["rotation_deg"] = [float(np.rad2deg(a)) for a in np.asarray(rotation)]
+        if translation is not None:
+            actuation["translation_mm"] = [mm(b) for b in np.asarray(translation)]
+        data["actuation"] = actuation
+    return data
+
+
+def _precurvature_table(prec: AbstractPrecurvature, index: int) -> dict[str, Any]:
+    mm = lambda x: 1e3 * float(x)  # noqa: E731
+    # Helix and Arc are Piecewise-like too: test the specific kinds first.
+    if isinstance(prec, Straight):
+        return {"kind": "straight"}
+    if isinstance(prec, Arc):
+        return {"kind": "arc", "start_mm": mm(prec.start), "curvature_per_m": float(prec.curvature)}
+    if isinstance(prec, Helix):
+        return {
+            "kind": "helix",
+            "start_mm": mm(prec.start),
+            "curvature_per_m": float(prec.curvature),
+            "torsion_per_m": float(prec.torsion),
+        }
+    if isinstance(prec, Piecewise):
+        return {
+            "kind": "piecewise",
+            "starts_mm": [mm(x) for x in np.asarray(prec.starts)],
+            "curvatures_per_m": [float(x) for x in np.asarray(prec.curvatures)],
+            "torsions_per_m": [float(x) for x in np.asarray(prec.torsions)],
+        }
+    raise ValueError(
+        f"robot_to_dict: tube {index}'s precurvature is a {type(prec).__name__}, which has no "
+        "robot-file form (straight, arc, helix or piecewise)."
+    )
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        value = float(value)
+        if not math.isfinite(value):
+            raise ValueError(f"save_robot: cannot write the non-finite number {value}.")
+        # 15 significant digits drop the last-bit noise of unit conversions (0.92 rather
+        # than 0.9200000000000002) and keep every number to 1e-15 relative; repr of the
+        # result is valid TOML (1e-05, 0.92, 65.0).
+        return repr(float(f"{value:.15g}"))
+    if isinstance(value, str):
+        # JSON's string escapes are a subset of TOML's basic strings.
+        import json
+
+        return json.dumps(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, Mapping):
+        return "{ " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + " }"
+    raise TypeError(f"save_robot: cannot write a {type(value).__name__} to TOML.")
+
+
+def robot_to_toml(data: Mapping[str, Any], *, comment: str | None = None) -> str:
+    """TOML text for the dict of [`robot_to_dict`][] (tubes as `[[tube]]` tables)."""
+    lines = [f"# {line}".rstrip() for line in (comment or "").splitlines()]
+    if lines:
+        lines.append("")
+    for key in ("name", "description", "idealised_nesting"):
+        if key in data:
+            lines.append(f"{key} = {_toml_value(data[key])}")
+    for table in data["tube"]:
+        lines += ["", "[[tube]]"]
+        lines += [f"{key} = {_toml_value(value)}" for key, value in table.items()]
+    if "actuation" in data:
+        lines += ["", "[actuation]"]
+        lines += [f"{key} = {_toml_value(value)}" for key, value in data["actuation"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def save_robot(
+    path: str | pathlib.Path,
+    robot: Robot,
+    *,
+    rotation=None,
+    translation=None,
+    tube_names=None,
+    name: str | None = None,
+    description: str | None = None,
+    comment: str | None = None,
+) -> None:
+    """Write `robot` as a robot file ([`load_robot`][] reads it back to the same numbers).
+
+    Arguments as [`robot_to_dict`][]; `comment` is written as `#` lines at the top (robot
+    files ignore comments, so it can carry e.g. a calibration's report).
+    """
+    data = robot_to_dict(
+        robot,
+        rotation=rotation,
+        translation=translation,
+        tube_names=tube_names,
+        name=name,
+        description=description,
+    )
+    pathlib.Path(path).write_text(robot_to_toml(data, comment=comment))

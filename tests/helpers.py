@@ -106,3 +106,49 @@ def two_tube_near_threshold(fraction, transmission=0.0, unequal=False, length=0.
     ]
     translation = jnp.full((2,), -transmission)
     return idealised_robot(tubes), translation, fraction * lam_threshold
+
+
+def rotation_matrix(vector):
+    """exp of the skew matrix of `vector` (Rodrigues), NumPy: an independent rotation for
+    synthetic registrations."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(np.asarray(vector, dtype=float)).as_matrix()
+
+
+def synthetic_measurements(
+    robot,
+    rotations,
+    translations,
+    *,
+    rotation=np.eye(3),
+    translation=np.zeros(3),
+    tip_offset=np.zeros(3),
+    noise=1e-4,
+    seed=0,
+    path=True,
+):
+    """Tracked points of `robot` at the actuations, as a tracker would measure them: the
+    tip (plus `tip_offset` in the tip frame) mapped by the registration (`rotation`,
+    `translation`) and perturbed by Gaussian noise of `noise` m per coordinate.
+
+    Along a path (`cj.sweep`, warm-started, snaps included) or each actuation on its own
+    (`cj.solve`, default branch). Returns (measured (m, 3), tip frames (m, 3, 3) in the
+    tracker frame, the noise added (m, 3))."""
+    import jax
+
+    rotations = np.asarray(rotations, dtype=float)
+    translations = np.broadcast_to(np.asarray(translations, dtype=float), rotations.shape)
+    if path:
+        solution = cj.sweep(robot, rotations, translations).solution
+    else:
+        solution = jax.jit(jax.vmap(lambda a, b: cj.solve(robot, a, b, throw=False)))(
+            rotations, translations
+        )
+    assert bool(np.all(np.asarray(solution.converged))), "synthetic data: a solve failed"
+    tip = np.asarray(solution.tip_position)
+    frame = np.asarray(solution.tip_rotation)
+    point = tip + frame @ np.asarray(tip_offset, dtype=float)
+    added = noise * np.random.default_rng(seed).standard_normal(point.shape)
+    measured = point @ np.asarray(rotation).T + np.asarray(translation) + added
+    return measured, np.asarray(rotation) @ frame, added
