@@ -48,6 +48,7 @@ reported as NaN, left at their initial values in the robot, and named in an
 
 import time
 import warnings
+from types import SimpleNamespace
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -730,84 +731,29 @@ def _split_options(caller: str, solve_options: dict) -> dict:
     return options
 
 
-def calibrate(
-    robot: Robot | None,
-    rotations: Float[ArrayLike, "points tubes"],
-    translations: Float[ArrayLike, "points tubes"] | None,
-    measured_tip_positions: Float[ArrayLike, "points 3"],
+def _setup(
+    robot,
+    rotations,
+    translations,
+    measured_tip_positions,
     *,
-    fit: Sequence[str | Callable] | str | Callable = ("curvature",),
-    registration: bool | Registration = True,
-    measured_tip_rotations: Float[ArrayLike, "points 3 3"] | None = None,
-    orientation_weight: float = 0.01,
-    weights: Float[ArrayLike, " points"] | None = None,
-    path: bool = True,
-    initial_parameters: ArrayLike | None = None,
-    parameter_names: Sequence[str] | None = None,
-    tip_mass: float | None = None,
-    max_iterations: int = 50,
-    tolerance: float = 1e-6,
-    max_branch_updates: int = 3,
-    rcond: float = 1e-7,
-    identifiability_floor: float = 1e-7,
-    verbose: bool = False,
-    **solve_options,
-) -> Calibration:
-    r"""Fit a robot's parameters to measured tip positions (and orientations).
-
-    **Arguments:**
-
-    - `robot`: the initial [`Robot`][] (the fit starts from its values; its structure is
-      kept). With a function in `fit`, pass `None` (the robot is that function's at
-      `initial_parameters`).
-    - `rotations`: `(m, n)` commanded base rotations, rad, one row per measurement.
-    - `translations`: `(m, n)` commanded translations, m (or `(n,)` held, or None: zero).
-    - `measured_tip_positions`: `(m, 3)` the tracked point at each, tracker frame, m.
-    - `fit`: what is free, a sequence of names: `"curvature"`, `"straight_length"` (where
-      the curved part starts), `"youngs_modulus"`, `"poisson_ratio"` or `"shear_modulus"`
-      (whichever each tube was given: its torsional stiffness), `"rotation_offset"` and
-      `"translation_offset"` (actuator zeros), `"tip_offset"` (the tracked point relative to
-      the tip frame, 3 values), and with `gravity` among the solve options `"density"` and
-      `"tip_mass"`. `"name"` fits every tube where it applies, `"name:K"` tube K (1 =
-      innermost), `"name:shared"` one value for all tubes. Or a function from a parameter
-      vector to a `Robot` (with `initial_parameters`, and optionally `parameter_names`),
-      alone or with the actuator and tracker names. Note that without a known load only
-      *ratios* of the moduli are observable from positions: fitting every tube's Young's
-      modulus leaves their common scale undetermined (reported as not identifiable).
-    - `registration`: `True` (default) fits the rigid transform from the robot's base frame
-      to the tracker's frame (6 parameters) with the model; `False`: the tracker measures in
-      the robot's base frame; a [`Registration`][]: a known transform, held fixed.
-    - `measured_tip_rotations`: optional `(m, 3, 3)` measured tip frames (columns: the
-      body axes, tracker frame); their residual is the rotation angle times
-      `orientation_weight` (m/rad).
-    - `weights`: optional `(m,)` weights $w_j \ge 0$ of the measurements in the cost (0
-      leaves one out, e.g. a point without a valid equilibrium or an outlier).
-    - `path`: the measurements were taken along a commanded path, in this order: solve them
-      warm-started one from the next (the branch the robot followed, snaps included).
-      `False`: each is solved on its own from the default start.
-    - `tip_mass`: a point mass at the tip, kg (its weight is added to `tip_force`; needs
-      `gravity`); the initial value when `"tip_mass"` is fitted.
-    - `max_iterations`, `tolerance`: of Levenberg--Marquardt (relative and absolute, on the
-      scaled parameters and on the residuals in mm).
-    - `max_branch_updates`: how often the path may be re-solved with the fitted parameters
-      and the fit continued when measurements changed branch.
-    - `rcond`, `identifiability_floor`: a direction of the scaled parameters is not
-      identifiable when its singular value of the Jacobian is below `rcond` times the
-      largest, or when a unit change along it moves the predictions by less than
-      `identifiability_floor` metres RMS.
-    - `verbose`: print a line per iteration.
-    - `**solve_options`: passed to every [`solve`][] (`integrator`, `rtol`, `atol`,
-      `max_steps`, and the loads `tip_force`, `tip_moment`, `gravity` where `solve`
-      takes them). The default integrator is `cj.FixedSteps()` resolved for the initial
-      robot once, so that every solve of the fit uses the same discretisation.
-
-    **Returns:** a [`Calibration`][].
-
-    **Raises:** `ValueError` for malformed inputs (naming the argument) and when a
-    measurement that enters the fit has no equilibrium at the initial parameters (give it
-    weight 0, or fix the actuation).
-    """
-    started = time.perf_counter()
+    fit,
+    registration,
+    measured_tip_rotations,
+    orientation_weight,
+    weights,
+    path,
+    initial_parameters,
+    parameter_names,
+    tip_mass,
+    max_iterations,
+    tolerance,
+    say,
+    started,
+    solve_options,
+) -> SimpleNamespace:
+    """Everything `calibrate` checks and prepares before the fit: the parameter map, the
+    equilibria at the initial parameters (their branches chosen) and the `_Problem`."""
     dtype = jnp.result_type(float)
     options = _split_options("calibrate", solve_options)
     functions = [f for f in ([fit] if callable(fit) else list(fit)) if callable(f)]
@@ -896,7 +842,6 @@ def calibrate(
     z0 = pmap.initial
     tip_mass0 = None if tip_mass is None else jnp.asarray(tip_mass, dtype)
     model0 = build_model(pmap, z0, robot, tip_mass0)
-    say = print if verbose else (lambda *_: None)
     candidates = _candidates(model0, rotations, translations, options, path)
     say(f"calibrate: {m} measurements solved ({time.perf_counter() - started:.1f} s)")
     used = w > 0
@@ -954,6 +899,129 @@ def calibrate(
             f"{int(failed[0])}: {first.message}) Give them weight 0, or check the "
             "actuations (translations must satisfy the constraints of cj.solve)."
         )
+    return SimpleNamespace(
+        robot=robot,
+        pmap=pmap,
+        problem=problem,
+        held=held,
+        used=used,
+        rows=rows,
+        rotations=rotations,
+        translations=translations,
+        measured=measured,
+        measured_R=measured_R,
+        options=options,
+        z0=z0,
+        m=m,
+    )
+
+
+def calibrate(
+    robot: Robot | None,
+    rotations: Float[ArrayLike, "points tubes"],
+    translations: Float[ArrayLike, "points tubes"] | None,
+    measured_tip_positions: Float[ArrayLike, "points 3"],
+    *,
+    fit: Sequence[str | Callable] | str | Callable = ("curvature",),
+    registration: bool | Registration = True,
+    measured_tip_rotations: Float[ArrayLike, "points 3 3"] | None = None,
+    orientation_weight: float = 0.01,
+    weights: Float[ArrayLike, " points"] | None = None,
+    path: bool = True,
+    initial_parameters: ArrayLike | None = None,
+    parameter_names: Sequence[str] | None = None,
+    tip_mass: float | None = None,
+    max_iterations: int = 50,
+    tolerance: float = 1e-6,
+    max_branch_updates: int = 3,
+    rcond: float = 1e-7,
+    identifiability_floor: float = 1e-7,
+    verbose: bool = False,
+    **solve_options,
+) -> Calibration:
+    r"""Fit a robot's parameters to measured tip positions (and orientations).
+
+    **Arguments:**
+
+    - `robot`: the initial [`Robot`][] (the fit starts from its values; its structure is
+      kept). With a function in `fit`, pass `None` (the robot is that function's at
+      `initial_parameters`).
+    - `rotations`: `(m, n)` commanded base rotations, rad, one row per measurement.
+    - `translations`: `(m, n)` commanded translations, m (or `(n,)` held, or None: zero).
+    - `measured_tip_positions`: `(m, 3)` the tracked point at each, tracker frame, m.
+    - `fit`: what is free, a sequence of names: `"curvature"`, `"straight_length"` (where
+      the curved part starts), `"youngs_modulus"`, `"poisson_ratio"` or `"shear_modulus"`
+      (whichever each tube was given: its torsional stiffness), `"rotation_offset"` and
+      `"translation_offset"` (actuator zeros), `"tip_offset"` (the tracked point relative to
+      the tip frame, 3 values), and with `gravity` among the solve options `"density"` and
+      `"tip_mass"`. `"name"` fits every tube where it applies, `"name:K"` tube K (1 =
+      innermost), `"name:shared"` one value for all tubes. Or a function from a parameter
+      vector to a `Robot` (with `initial_parameters`, and optionally `parameter_names`),
+      alone or with the actuator and tracker names. Note that without a known load only
+      *ratios* of the moduli are observable from positions: fitting every tube's Young's
+      modulus leaves their common scale undetermined (reported as not identifiable).
+    - `registration`: `True` (default) fits the rigid transform from the robot's base frame
+      to the tracker's frame (6 parameters) with the model; `False`: the tracker measures in
+      the robot's base frame; a [`Registration`][]: a known transform, held fixed.
+    - `measured_tip_rotations`: optional `(m, 3, 3)` measured tip frames (columns: the
+      body axes, tracker frame); their residual is the rotation angle times
+      `orientation_weight` (m/rad).
+    - `weights`: optional `(m,)` weights $w_j \ge 0$ of the measurements in the cost (0
+      leaves one out, e.g. a point without a valid equilibrium or an outlier).
+    - `path`: the measurements were taken along a commanded path, in this order: solve them
+      warm-started one from the next (the branch the robot followed, snaps included).
+      `False`: each is solved on its own from the default start.
+    - `tip_mass`: a point mass at the tip, kg (its weight is added to `tip_force`; needs
+      `gravity`); the initial value when `"tip_mass"` is fitted.
+    - `max_iterations`, `tolerance`: of Levenberg--Marquardt (relative and absolute, on the
+      scaled parameters and on the residuals in mm).
+    - `max_branch_updates`: how often the path may be re-solved with the fitted parameters
+      and the fit continued when measurements changed branch.
+    - `rcond`, `identifiability_floor`: a direction of the scaled parameters is not
+      identifiable when its singular value of the Jacobian is below `rcond` times the
+      largest, or when a unit change along it moves the predictions by less than
+      `identifiability_floor` metres RMS.
+    - `verbose`: print a line per iteration.
+    - `**solve_options`: passed to every [`solve`][] (`integrator`, `rtol`, `atol`,
+      `max_steps`, and the loads `tip_force`, `tip_moment`, `gravity` where `solve`
+      takes them). The default integrator is `cj.FixedSteps()` resolved for the initial
+      robot once, so that every solve of the fit uses the same discretisation.
+
+    **Returns:** a [`Calibration`][].
+
+    **Raises:** `ValueError` for malformed inputs (naming the argument) and when a
+    measurement that enters the fit has no equilibrium at the initial parameters (give it
+    weight 0, or fix the actuation).
+    """
+    started = time.perf_counter()
+    say = print if verbose else (lambda *_: None)
+    setup = _setup(
+        robot,
+        rotations,
+        translations,
+        measured_tip_positions,
+        fit=fit,
+        registration=registration,
+        measured_tip_rotations=measured_tip_rotations,
+        orientation_weight=orientation_weight,
+        weights=weights,
+        path=path,
+        initial_parameters=initial_parameters,
+        parameter_names=parameter_names,
+        tip_mass=tip_mass,
+        max_iterations=max_iterations,
+        tolerance=tolerance,
+        say=say,
+        started=started,
+        solve_options=solve_options,
+    )
+    pmap, problem, held, used, rows = (
+        setup.pmap, setup.problem, setup.held, setup.used, setup.rows
+    )
+    rotations, translations, measured, measured_R = (
+        setup.rotations, setup.translations, setup.measured, setup.measured_R
+    )
+    options, z0, dtype = setup.options, setup.z0, jnp.result_type(float)
     initial_predicted, _, _, _ = _observe(problem, z0, held)
     solver = optx.LevenbergMarquardt(rtol=float(tolerance), atol=float(tolerance))
     # Scale the solver's variables so that every column of the Jacobian at the start has

@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._precurvature import Arc, Helix, Piecewise
+from ._precurvature import Arc, Helix, Piecewise, Straight
 from ._robot import Robot
 
 #: Quantities with one value per tube.
@@ -271,7 +271,7 @@ def _split(item: str, n: int) -> tuple[str, str | int | None]:
 
 
 def _piecewise_constant(tube) -> bool:
-    return isinstance(tube.precurvature, Arc | Helix | Piecewise)
+    return isinstance(tube.precurvature, Straight | Arc | Helix | Piecewise)
 
 
 def _applies(name: str, tube) -> str | None:

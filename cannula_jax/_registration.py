@@ -56,7 +56,9 @@ class Registration(eqx.Module):
 
     def __call__(self, points: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3"]:
         """Map points from the robot's base frame to the tracker's frame."""
-        return jnp.asarray(points) @ self.rotation.T + self.translation
+        points = jnp.asarray(points)
+        t = self.translation.reshape((1,) * (points.ndim - 1) + (3,))
+        return points @ self.rotation.T + t
 
     def inverse(self) -> "Registration":
         """The transform from the tracker's frame to the robot's base frame."""
