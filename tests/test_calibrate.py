@@ -156,7 +156,14 @@ TIP_OFFSET = np.array([0.4e-3, -0.3e-3, 1.5e-3])
 
 @pytest.fixture(scope="module")
 def random_actuations(test_robot):
-    rotation, translation = cj.sample_actuations(test_robot, TRAIN + HELD_OUT, seed=3)
+    # Relative rotations within +-90 deg: a single stable equilibrium at each actuation, so
+    # that solving each on its own (path=False) is what the robot did. (With any relative
+    # rotation this robot has two stable equilibria at some actuations, and which one a
+    # measurement saw depends on how the robot got there: that is what path=True is for.)
+    limits = np.tile([-np.pi / 4, np.pi / 4], (3, 1))
+    rotation, translation = cj.sample_actuations(
+        test_robot, TRAIN + HELD_OUT, seed=3, rotation_limits=limits
+    )
     rotation, translation = np.asarray(rotation), np.asarray(translation)
     R, t = rotation_matrix([-0.5, 0.3, 1.1]), np.array([0.2, -0.1, 0.05])
     measured, _, noise = synthetic_measurements(
