@@ -120,17 +120,17 @@ def _solve_chunk(model: Model, rotations, translations, carry, options):
     return jax.lax.scan(step, carry, (rotations, translations))[1]
 
 
+def _solution_of(model: Model, a, b, options) -> Solution:
+    kwargs = _solve_keywords(options, model)
+    return solve(model.robot, a, b, throw=False, branch="nearest", **kwargs)
+
+
 def _no_solution(model: Model, rotation, translation, options) -> Solution:
     """A Solution of the right structure with NaN unknowns: as a warm start it makes
     `solve(..., branch="stable")` fall back to its own starts. The first measurement of a
     path is solved that way, by the same compiled scan as all the others (a start from the
     default guess would be a second compilation of the whole solve)."""
-
-    def shape(model, a, b):
-        kwargs = _solve_keywords(options, model)
-        return solve(model.robot, a, b, throw=False, branch="nearest", **kwargs)
-
-    struct = eqx.filter_eval_shape(shape, model, rotation, translation)
+    struct = eqx.filter_eval_shape(_solution_of, model, rotation, translation, options)
     return jax.tree.map(
         lambda x: jnp.full(x.shape, jnp.nan, x.dtype)
         if jnp.issubdtype(x.dtype, jnp.inexact)

@@ -474,3 +474,77 @@ def test_measurement_file_errors_name_line_and_column(tmp_path):
         cj.load_measurements(path)
     text = str(info.value)
     assert "rotation_deg_1..rotation_deg_2" in text and "qw, qx, qy, qz" in text
+
+
+# --------------------------------------------------------------------------------------
+# The command line (in this process, so that it reuses the fixture's compilations)
+
+
+@pytest.fixture(scope="module")
+def multistable_files(multistable, tmp_path_factory):
+    out = tmp_path_factory.mktemp("calibrate")
+    start = scaled_curvatures(multistable["robot"], (1.2, 0.85))
+    cj.save_robot(out / "robot.toml", start, translation=multistable["translation"], name="two")
+    commanded = multistable["commanded"]
+    cj.save_measurements(
+        out / "tips.csv",
+        commanded,
+        np.broadcast_to(multistable["translation"], commanded.shape),
+        multistable["measured"],
+        comment="synthetic, 0.1 mm noise",
+    )
+    return out
+
+
+def test_cli_calibrate_matches_the_library(multistable, multistable_files):
+    import json
+
+    from click.testing import CliRunner
+
+    from cannula_jax._cli import cli
+
+    out = multistable_files
+    args = [
+        "calibrate", str(out / "robot.toml"), str(out / "tips.csv"),
+        "--fit", "curvature,rotation_offset:2", "--holdout", "0.3",
+        "--out", str(out / "fitted.toml"), "--plot", str(out / "fit.png"), "--json",
+    ]
+    result = CliRunner().invoke(cli, args, catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    record = json.loads(result.output)
+    cal = multistable["cal"]
+    assert record["train_points"] == PATH_TRAIN
+    assert record["held_out_points"] == PATH_POINTS - PATH_TRAIN
+    fitted = {p["name"]: p for p in record["parameters"]}
+    for name, value, se in zip(cal.names, cal.values, cal.standard_errors):
+        scale = 180 / np.pi if "rotation" in name else (1e3 if "translation" in name else 1.0)
+        assert fitted[name]["fitted"] == pytest.approx(scale * value, rel=1e-6, abs=1e-9)
+        assert fitted[name]["standard_error"] == pytest.approx(scale * se, rel=1e-3)
+    held_out = multistable["measured"][PATH_TRAIN:] - multistable["predicted"]
+    rms = 1e3 * np.sqrt(np.mean(np.sum(held_out**2, axis=1)))
+    assert record["held_out_rms_mm"] == pytest.approx(rms, rel=1e-6)
+    robot = cj.load_robot(out / "fitted.toml").robot
+    for i in range(2):
+        assert float(robot.tubes[i].precurvature.curvature) == pytest.approx(
+            float(cal.robot.tubes[i].precurvature.curvature), rel=1e-9
+        )
+    assert (out / "fit.png").stat().st_size > 10_000
+    text = (out / "fitted.toml").read_text()
+    assert "# curvature:1 = " in text and "registration" in text
+
+
+def test_cli_calibrate_reports_bad_input(multistable_files, tmp_path):
+    from click.testing import CliRunner
+
+    from cannula_jax._cli import cli
+
+    out = multistable_files
+    base = ["calibrate", str(out / "robot.toml")]
+    result = CliRunner().invoke(
+        cli, base + [str(out / "tips.csv"), "--fit", "curvture", "--out", str(tmp_path / "f")]
+    )
+    assert result.exit_code == 1 and "did you mean 'curvature'" in result.output
+    bad = tmp_path / "bad.csv"
+    bad.write_text("rotation_deg_1,x_mm,y_mm,z_mm\n0,1,2,3\n")
+    result = CliRunner().invoke(cli, base + [str(bad), "--fit", "curvature", "--out", "f"])
+    assert result.exit_code == 1 and "1 rotation columns" in result.output

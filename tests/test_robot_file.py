@@ -4,6 +4,8 @@ import pathlib
 import textwrap
 import tomllib
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import assert_close
@@ -231,3 +233,46 @@ def test_actuation_problems(tmp_path):
 def test_no_tubes(tmp_path):
     message, _ = problems_of(write(tmp_path, 'name = "nothing"\n'))
     assert "at least one `[[tube]]` table" in message
+
+
+@pytest.mark.parametrize("name", ["paper_robot", "test_robot", "four_tube_helix"])
+def test_robot_files_round_trip_through_save_robot(name, tmp_path):
+    original = cj.load_robot(EXAMPLES / f"{name}.toml")
+    path = tmp_path / "copy.toml"
+    cj.save_robot(
+        path,
+        original.robot,
+        rotation=original.rotation,
+        translation=original.translation,
+        tube_names=original.tube_names,
+        name=original.name,
+        description=original.description,
+        comment="written by the round-trip test\nsecond line",
+    )
+    copy = cj.load_robot(path)
+    assert copy.tube_names == original.tube_names and copy.name == original.name
+    assert jax.tree.structure(copy.robot) == jax.tree.structure(original.robot)
+    for a, b in zip(jax.tree.leaves(copy.robot), jax.tree.leaves(original.robot)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-14)
+    np.testing.assert_allclose(copy.rotation, original.rotation, rtol=1e-14)
+    np.testing.assert_allclose(copy.translation, original.translation, rtol=1e-14)
+    assert path.read_text().startswith("# written by the round-trip test\n# second line\n")
+    # The dict form is what the file parses to.
+    data = cj.robot_to_dict(original.robot, tube_names=original.tube_names)
+    again = cj.robot_from_dict(data)
+    for a, b in zip(jax.tree.leaves(again.robot), jax.tree.leaves(original.robot)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-14)
+
+
+def test_save_robot_refuses_a_smooth_precurvature(tmp_path):
+    class Clothoid(cj.AbstractSmoothPrecurvature):
+        rate: jax.Array
+        jumps: jax.Array
+
+        def __call__(self, sigma):
+            return self.rate * sigma, jnp.zeros_like(sigma)
+
+    tube = cj.Tube(1e-3, 0.5e-3, 50e9, 0.1, Clothoid(jnp.asarray(5.0), jnp.zeros(0)),
+                   poisson_ratio=0.3)
+    with pytest.raises(ValueError, match="tube 1's precurvature is a Clothoid"):
+        cj.save_robot(tmp_path / "x.toml", cj.Robot([tube]))
