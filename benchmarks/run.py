@@ -2,6 +2,7 @@
 
     python -m benchmarks [--size tiny|full] [--device cpu|gpu] [--cpu-devices N]
                          [--float32] [--out results.json] [--plot work_precision.png]
+                         [--calibration]
 
 For each case (the paper's Fig. 3 robot; the 3-tube test robot with staggered tubes and
 random translations; a 4-tube robot with a helical inner tube) and random actuations from a
@@ -88,6 +89,12 @@ def parse():
     parser.add_argument("--out", default="benchmark_results.json")
     parser.add_argument("--plot", default="work_precision.png")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--calibration",
+        action="store_true",
+        help="also run the calibration case (benchmarks/calibration.py: cj.calibrate against "
+        "SciPy least_squares with finite differences)",
+    )
     return parser.parse_args()
 
 
@@ -105,6 +112,11 @@ def main():
 
     size = SIZES[args.size]
     report = suite.run(args, size)
+    if args.calibration:
+        from benchmarks import calibration
+
+        report["calibration"] = calibration.run()
+        calibration.report(report["calibration"])
     with open(args.out, "w") as f:
         json.dump(report, f, indent=1, default=float)
     print(f"\nwrote {args.out} and {args.plot}")
