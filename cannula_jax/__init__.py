@@ -9,6 +9,11 @@ translations. Units are SI; tubes are listed innermost first.
 from . import examples as examples
 from ._batched import BatchSolution as BatchSolution, solve_batch as solve_batch
 from ._cache import enable_compilation_cache as enable_compilation_cache
+from ._calibrate import (
+    Calibration as Calibration,
+    IdentifiabilityWarning as IdentifiabilityWarning,
+    calibrate as calibrate,
+)
 from ._equilibria import (
     Equilibria as Equilibria,
     SnapCheck as SnapCheck,
@@ -32,8 +37,15 @@ from ._integrator import (
     FixedSteps as FixedSteps,
 )
 from ._jacobian import compliance as compliance, tip_jacobian as tip_jacobian
+from ._measurements import (
+    MeasurementFileError as MeasurementFileError,
+    Measurements as Measurements,
+    load_measurements as load_measurements,
+    save_measurements as save_measurements,
+)
 from ._plot import (
     plot_backbone as plot_backbone,
+    plot_calibration as plot_calibration,
     plot_sweep as plot_sweep,
     plot_twist as plot_twist,
     plot_workspace as plot_workspace,
@@ -46,12 +58,15 @@ from ._precurvature import (
     Piecewise as Piecewise,
     Straight as Straight,
 )
+from ._registration import Registration as Registration
 from ._robot import NestingWarning as NestingWarning, Robot as Robot
 from ._robot_file import (
     RobotFile as RobotFile,
     RobotFileError as RobotFileError,
     load_robot as load_robot,
     robot_from_dict as robot_from_dict,
+    robot_to_dict as robot_to_dict,
+    save_robot as save_robot,
 )
 from ._sampling import (
     actuation_from_unit as actuation_from_unit,
