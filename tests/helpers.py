@@ -264,22 +264,23 @@ def synthetic_measurements(
     noise=1e-4,
     seed=0,
     path=True,
+    **loads,
 ):
     """Tracked points of `robot` at the actuations, as a tracker would measure them: the
     tip (plus `tip_offset` in the tip frame) mapped by the registration (`rotation`,
     `translation`) and perturbed by Gaussian noise of `noise` m per coordinate.
 
     Along a path (`cj.sweep`, warm-started, snaps included) or each actuation on its own
-    (`cj.solve`, default branch). Returns (measured (m, 3), tip frames (m, 3, 3) in the
+    (`cj.solve`, default branch), under the `loads` (`tip_force=`, ... as `cj.solve`). Returns (measured (m, 3), tip frames (m, 3, 3) in the
     tracker frame, the noise added (m, 3))."""
     import jax
 
     rotations = np.asarray(rotations, dtype=float)
     translations = np.broadcast_to(np.asarray(translations, dtype=float), rotations.shape)
     if path:
-        solution = cj.sweep(robot, rotations, translations).solution
+        solution = cj.sweep(robot, rotations, translations, **loads).solution
     else:
-        solution = jax.jit(jax.vmap(lambda a, b: cj.solve(robot, a, b, throw=False)))(
+        solution = jax.jit(jax.vmap(lambda a, b: cj.solve(robot, a, b, throw=False, **loads)))(
             rotations, translations
         )
     assert bool(np.all(np.asarray(solution.converged))), "synthetic data: a solve failed"

@@ -249,6 +249,34 @@ def test_youngs_modulus_alone_is_not_identifiable_from_positions(small_path):
     assert cal.rms_error == pytest.approx(np.sqrt(3) * NOISE, rel=0.35)
 
 
+def test_a_known_tip_force_makes_the_common_modulus_identifiable(small_path):
+    # With a known load the deflection measures the stiffness itself, not only ratios: the
+    # same path as above, pushed sideways by 0.5 N, recovers a common Young's modulus that
+    # starts 25 % off.
+    robot, rotations, translation, _ = small_path
+    force = np.array([0.5, 0.0, 0.0])
+    measured, _, _ = synthetic_measurements(
+        robot, rotations, translation, noise=NOISE, seed=5, tip_force=force
+    )
+    truth = float(robot.tubes[0].youngs_modulus)
+    start = eqx.tree_at(
+        lambda r: [t.youngs_modulus for t in r.tubes], robot, [jnp.asarray(1.25 * truth)] * 2
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", cj.IdentifiabilityWarning)
+        cal = cj.calibrate(
+            start,
+            rotations,
+            translation,
+            measured,
+            fit=["youngs_modulus:shared"],
+            registration=False,
+            tip_force=force,
+        )
+    assert_recovered(cal, {"youngs_modulus:shared": truth})
+    assert cal.rms_error == pytest.approx(np.sqrt(3) * NOISE, rel=0.35)
+
+
 def test_a_function_from_a_vector_to_a_robot(small_path):
     robot, rotations, translation, measured = small_path
     kappa = float(robot.tubes[0].precurvature.curvature)
@@ -460,10 +488,6 @@ def test_calibrate_checks_its_inputs(test_robot):
         cj.calibrate(test_robot, rotations, translations, np.zeros((4, 3)), weights=np.zeros(4))
     with pytest.raises(ValueError, match="`branch` is chosen by calibrate"):
         cj.calibrate(test_robot, rotations, translations, np.zeros((4, 3)), branch="stable")
-    with pytest.raises(ValueError, match="does not take gravity"):
-        if "gravity" in __import__("inspect").signature(cj.solve).parameters:
-            pytest.skip("cj.solve takes loads now")
-        cj.calibrate(test_robot, rotations, translations, np.zeros((4, 3)), gravity=[0, 0, -9.81])
 
 
 def test_measurement_file_round_trip(tmp_path):
