@@ -59,7 +59,7 @@ import numpy as np
 import optimistix as optx
 
 from ._custom_types import Array, ArrayLike, Float
-from ._integrator import FixedSteps
+from ._integrator import FixedSteps, static_substeps
 from ._parameters import Model, ParameterMap, build_model, parse_fit, solve_accepts
 from ._registration import Registration, kabsch, rotation_from_vector, rotation_vector
 from ._robot import Robot
@@ -833,10 +833,14 @@ def _setup(
     if tip_mass is not None and "gravity" not in options:
         raise ValueError("calibrate: `tip_mass` needs `gravity=` (m/s^2, world frame).")
     integrator = options.get("integrator", FixedSteps())
-    if isinstance(integrator, FixedSteps):
-        # One discretisation for every solve of the fit: a traced robot would otherwise get
-        # another step count than a concrete one.
-        options["integrator"] = integrator.for_robot(robot)
+    if isinstance(integrator, FixedSteps) and integrator.steps is None:
+        # The step rule gives a traced robot the same steps as a concrete one, but through
+        # a loop of dynamic length; the fit pins the initial robot's steps instead (static
+        # loops, one discretisation for every solve of the fit).
+        substeps = static_substeps(integrator, robot)
+        options["integrator"] = FixedSteps(
+            solver=integrator.solver, steps=substeps * integrator.points_per_section
+        )
 
     z0 = pmap.initial
     tip_mass0 = None if tip_mass is None else jnp.asarray(tip_mass, dtype)

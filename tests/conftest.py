@@ -39,3 +39,23 @@ def paper_robot():
 @pytest.fixture(scope="session")
 def test_robot():
     return cj.examples.three_tube_test_robot()
+
+
+# XLA:CPU has twice killed a long serial run with a segmentation fault inside its compiler
+# (`backend_compile_and_load`, at different tests each time, never reproduced alone). Under
+# pytest-xdist a crashed worker is replaced and its file's unfinished tests, the crashed one
+# included, are run again by the new worker; the crash itself is reported as a skip the
+# first time a test crashes, and as the failure it is from the second time on.
+_crashes: dict[str, int] = {}
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_handlecrashitem(crashitem, report, sched):
+    _crashes[crashitem] = _crashes.get(crashitem, 0) + 1
+    if _crashes[crashitem] == 1:
+        report.outcome = "skipped"
+        report.longrepr = (
+            crashitem.split("::")[0],
+            0,
+            f"Skipped: the worker crashed while running {crashitem}; it runs again once",
+        )

@@ -271,7 +271,8 @@ def synthetic_measurements(
     `translation`) and perturbed by Gaussian noise of `noise` m per coordinate.
 
     Along a path (`cj.sweep`, warm-started, snaps included) or each actuation on its own
-    (`cj.solve`, default branch), under the `loads` (`tip_force=`, ... as `cj.solve`). Returns (measured (m, 3), tip frames (m, 3, 3) in the
+    (`cj.solve`, default branch), under the `loads` (`tip_force=`, ... as `cj.solve`).
+    Returns (measured (m, 3), tip frames (m, 3, 3) in the
     tracker frame, the noise added (m, 3))."""
     import jax
 

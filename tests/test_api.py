@@ -116,6 +116,7 @@ class Clothoid(cj.AbstractSmoothPrecurvature):
         return self.rate * sigma, jnp.zeros_like(sigma)
 
 
+@pytest.mark.slow  # ~20 s; smooth precurvatures: test_identities and the helix cases
 def test_user_defined_smooth_precurvature():
     robot = cj.Robot([tube(length=0.12, precurvature=Clothoid(rate=jnp.asarray(150.0)))])
     sol = cj.solve(robot, jnp.array([0.0]))
@@ -145,6 +146,7 @@ def test_helix_before_the_constraint_point_adds_its_built_in_twist():
     assert_close("base_torque", sol.base_torque, [0.0], atol=1e-12)
 
 
+@pytest.mark.slow  # ~15 s; float32 is measured by the benchmarks
 def test_float32_gives_the_same_shape_roughly():
     with jax.enable_x64(False):
         robot = cj.examples.paper_robot()

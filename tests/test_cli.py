@@ -125,6 +125,7 @@ def assert_png(path):
     assert data.startswith(b"\x89PNG") and len(data) > 5000
 
 
+@pytest.mark.slow  # ~50 s; `.ci/run` runs `cannula demo`, test_paper checks the Fig. 3 numbers
 def test_demo_prints_fig3_and_saves_a_picture(runs):
     stdout, _ = ok(runs("demo"))
     # The paper prints -0.36, -0.16, 0.52 N m; the four digits are the independent

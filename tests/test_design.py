@@ -43,6 +43,7 @@ def _loss(log_curvature, targets):
     return jnp.mean(error_mm2) + 100.0 * penalty, sols
 
 
+@pytest.mark.slow  # ~70 s; design gradients vs central differences: test_jacobian
 def test_optax_design_reaches_the_targets_and_the_result_reproduces_from_scratch():
     targets = jnp.stack(
         [

@@ -102,6 +102,7 @@ def draws(robot, truth):
     return force, tip, zs, estimates
 
 
+@pytest.mark.slow  # ~65 s; by default the covariance is checked as the linear response
 def test_covariance_matches_the_spread_over_repeated_draws(robot, draws):
     force, tip, _, estimates = draws
     assert all(bool(e.converged) for e in estimates)

@@ -29,6 +29,7 @@ def ik_run(test_robot):
     return targets, solve_all(jnp.asarray(targets))
 
 
+@pytest.mark.slow  # ~3 min: a 2000-target sweep; IK is covered by the faster tests here
 def test_at_least_99_percent_of_reachable_targets_within_a_tenth_of_a_millimetre(ik_run):
     targets, result = ik_run
     success = np.asarray(result.success[:NUM_TARGETS])

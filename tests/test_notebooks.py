@@ -12,6 +12,20 @@ import sys
 import pytest
 
 NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
+#: Notebooks whose kernels compile for a minute or more each, executed with `-m slow` only:
+#: what they show is tested by test_design, test_ik/test_workspace, test_stability,
+#: test_loads and test_force. The others run by default.
+HEAVY = {
+    "design_optimisation",
+    "workspace_and_ik",
+    "stability_and_snapping",
+    "loads",
+    "force_sensing",
+}
+NOTEBOOK_PARAMS = [
+    pytest.param(p, id=p.stem, marks=[pytest.mark.slow] if p.stem in HEAVY else [])
+    for p in NOTEBOOKS
+]
 CELL_TIMEOUT_S = 600
 
 
@@ -34,7 +48,7 @@ def test_there_are_notebooks():
     assert NOTEBOOKS, "notebooks/*.ipynb is empty"
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+@pytest.mark.parametrize("path", NOTEBOOK_PARAMS)
 def test_notebook_executes(path, kernel_spec_manager):
     import nbformat
     from jupyter_client.manager import AsyncKernelManager

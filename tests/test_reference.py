@@ -76,7 +76,11 @@ def _hard_robots():
     }
 
 
-@pytest.mark.parametrize("name", ["helix", "strong_mixed"])
+@pytest.mark.parametrize(
+    "name",
+    # strong_mixed: ~25 s more of compilation for a second hard robot; run with -m slow.
+    ["helix", pytest.param("strong_mixed", marks=pytest.mark.slow)],
+)
 def test_hard_robots_within_a_micrometre_and_the_error_estimate_tracks_it(name):
     robot, rotation, translation = _hard_robots()[name]
     rotation, translation = jnp.asarray(rotation), jnp.asarray(translation)

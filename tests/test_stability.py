@@ -92,6 +92,7 @@ def test_margin_gradient_matches_closed_form():
     np.testing.assert_allclose(grad, -np.sin(root * kappa * 0.1) * root * 0.1, rtol=1e-6)
 
 
+@pytest.mark.slow  # ~55 s; the multistart is checked against the branch policy in test_branch
 def test_reference_case_with_three_equilibria():
     (case,) = [c for c in reference_cases() if c["name"].startswith("c07")]
     robot = reference_robot(case)
