@@ -470,7 +470,8 @@ class Calibration(eqx.Module):
     num_branch_updates: int = eqx.field(static=True)
     time_s: float = eqx.field(static=True)
     path: bool = eqx.field(static=True)
-    options: dict = eqx.field(static=True)
+    # The solve keywords of the fit (loads are arrays: leaves, not static).
+    options: dict
 
     @property
     def parameters(self) -> dict[str, tuple[float, float]]:

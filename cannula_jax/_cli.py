@@ -1106,6 +1106,7 @@ def _save_calibration_picture(cal, test, title, path) -> None:
 )
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @click.option("--verbose", is_flag=True, help="Print a line per iteration.")
+@_load_options
 def calibrate(
     robot_file,
     measurements_file,
@@ -1120,6 +1121,9 @@ def calibrate(
     plot,
     as_json,
     verbose,
+    tip_force_n,
+    tip_moment_nm,
+    gravity,
 ):
     """Fit the robot in ROBOT.toml to tip positions measured at known actuations.
 
@@ -1132,8 +1136,11 @@ def calibrate(
         --holdout 0.3 --out fitted.toml --plot fit.png
 
     Prints each fitted value with its standard error, the train and held-out RMS, and
-    writes the fitted robot. Exit status: 0 on success, 1 for an invalid file or option,
-    3 when the fit did not converge (the files are written all the same).
+    writes the fitted robot. The loads the robot carried while it was measured (a tool's
+    weight, a known test force) are the file's [load] or --tip-force-n, --tip-moment-nm,
+    --gravity; with a known load the fit observes stiffness itself, not only its ratios.
+    Exit status: 0 on success, 1 for an invalid file or option, 3 when the fit did not
+    converge (the files are written all the same).
     """
     import cannula_jax as cj
 
@@ -1160,6 +1167,8 @@ def calibrate(
         order = np.random.default_rng(seed).permutation(m)
         test, train = np.sort(order[:held]), np.sort(order[held:])
     names = [f for f in fit.replace(" ", "").split(",") if f]
+    # The loads the robot carried while it was measured (a known tool weight, a test force).
+    loads = _loads(robot_file, tip_force_n, tip_moment_nm, gravity)
     notes = []
     with warnings.catch_warnings(record=True) as caught:
         # The command prints the library's warnings itself, after its table.
@@ -1180,6 +1189,7 @@ def calibrate(
                 path=path,
                 max_iterations=max_iterations,
                 verbose=verbose,
+                **loads,
             )
         except ValueError as error:
             raise click.ClickException(str(error)) from None
@@ -1241,6 +1251,7 @@ def calibrate(
         name=(robot_file.name or pathlib.Path(robot_file.path).stem) + " (calibrated)",
         description=robot_file.description,
         comment="\n".join(report),
+        **loads,
     )
     if not as_json:
         click.echo(f"fitted robot written to {out}")

@@ -249,6 +249,7 @@ def test_youngs_modulus_alone_is_not_identifiable_from_positions(small_path):
     assert cal.rms_error == pytest.approx(np.sqrt(3) * NOISE, rel=0.35)
 
 
+@pytest.mark.slow  # ~100 s: compiles the loaded solve, its sweep and its Jacobian
 def test_a_known_tip_force_makes_the_common_modulus_identifiable(small_path):
     # With a known load the deflection measures the stiffness itself, not only ratios: the
     # same path as above, pushed sideways by 0.5 N, recovers a common Young's modulus that
