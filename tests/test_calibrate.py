@@ -197,6 +197,7 @@ def random_actuations(test_robot):
     return dict(measured=measured, noise=noise, cal=cal, predicted=predicted)
 
 
+@pytest.mark.slow  # ~150 s; recovery with a registration: the multistable path above
 def test_random_actuations_recovery(random_actuations, test_robot):
     cal = random_actuations["cal"]
     assert cal.converged, cal.message

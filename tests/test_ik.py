@@ -11,25 +11,41 @@ from cannula_jax._ik import _project_translation
 from cannula_jax._robot import actuation_violations
 
 NUM_TARGETS = 100
+FEW = 12  # targets of the default tests
 UNREACHABLE = np.array([[0.0, 0.0, 0.40], [0.15, 0.0, 0.02]])  # beyond the longest reach
 
 
 @pytest.fixture(scope="module")
-def ik_run(test_robot):
+def reachable(test_robot):
     # Targets: tips of stable equilibria at quasi-random actuations (so reachable), drawn
-    # with another seed than IK's own seed table; plus two points out of reach.
+    # with another seed than IK's own seed table.
     rotation, translation = cj.sample_actuations(test_robot, NUM_TARGETS + 20, seed=1234)
     forward = cj.solve_many(
         test_robot, rotation, translation, progress=False, chunk_size=256, branch="nearest"
     )
     keep = np.flatnonzero(forward["converged"] & forward["stable"])[:NUM_TARGETS]
     assert keep.size == NUM_TARGETS
-    targets = np.concatenate([forward["tip_position"][keep], UNREACHABLE])
-    solve_all = jax.jit(jax.vmap(lambda p: cj.inverse_kinematics(test_robot, p)))
+    return forward["tip_position"][keep]
+
+
+def _ik(robot, targets):
+    solve_all = jax.jit(jax.vmap(lambda p: cj.inverse_kinematics(robot, p)))
     return targets, solve_all(jnp.asarray(targets))
 
 
-@pytest.mark.slow  # ~3 min: a 2000-target sweep; IK is covered by the faster tests here
+@pytest.fixture(scope="module")
+def ik_run(test_robot, reachable):
+    """IK on all NUM_TARGETS reachable targets (vmapped IK runs in lockstep: ~2 min)."""
+    return _ik(test_robot, reachable)
+
+
+@pytest.fixture(scope="module")
+def ik_few(test_robot, reachable):
+    """IK on the first FEW reachable targets, then the two points out of reach."""
+    return _ik(test_robot, np.concatenate([reachable[:FEW], UNREACHABLE]))
+
+
+@pytest.mark.slow  # ~3 min: 100 targets in lockstep; the tests below use FEW of them
 def test_at_least_99_percent_of_reachable_targets_within_a_tenth_of_a_millimetre(ik_run):
     targets, result = ik_run
     success = np.asarray(result.success[:NUM_TARGETS])
@@ -45,9 +61,10 @@ def test_at_least_99_percent_of_reachable_targets_within_a_tenth_of_a_millimetre
     assert np.all(status[success] == int(cj.IK_RESULTS.successful._value))
 
 
-def test_the_actuations_found_are_valid_and_reproduce_the_tip(test_robot, ik_run):
-    targets, result = ik_run
-    for k in range(0, NUM_TARGETS, 17):
+def test_the_actuations_found_are_valid_and_reproduce_the_tip(test_robot, ik_few):
+    targets, result = ik_few
+    assert np.mean(np.asarray(result.success[:FEW])) >= 0.9
+    for k in range(0, FEW, 2):
         if not bool(result.success[k]):
             continue
         a, b = np.asarray(result.rotation[k]), np.asarray(result.translation[k])
@@ -61,9 +78,9 @@ def test_the_actuations_found_are_valid_and_reproduce_the_tip(test_robot, ik_run
         assert np.linalg.norm(np.asarray(again.tip_position) - targets[k]) <= 1e-4
 
 
-def test_unreachable_targets_end_with_a_status_and_the_closest_point(test_robot, ik_run):
-    targets, result = ik_run
-    for k in range(NUM_TARGETS, NUM_TARGETS + len(UNREACHABLE)):
+def test_unreachable_targets_end_with_a_status_and_the_closest_point(test_robot, ik_few):
+    targets, result = ik_few
+    for k in range(FEW, FEW + len(UNREACHABLE)):
         assert not bool(result.success[k])
         assert int(result.status._value[k]) == int(cj.IK_RESULTS.unreachable._value)
         a, b = np.asarray(result.rotation[k]), np.asarray(result.translation[k])
@@ -75,7 +92,7 @@ def test_unreachable_targets_end_with_a_status_and_the_closest_point(test_robot,
         assert error > 0.05
     # The straight-up target is beyond the fully extended robot: the closest point found
     # is about as far from the base as the robot reaches.
-    assert float(jnp.linalg.norm(result.tip_position[NUM_TARGETS])) > 0.18
+    assert float(jnp.linalg.norm(result.tip_position[FEW])) > 0.18
 
 
 def test_translation_projection_is_the_euclidean_projection(test_robot):

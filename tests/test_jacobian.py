@@ -60,8 +60,9 @@ CONFIGURATIONS = [
     ("test", [2.5, 0.3, -0.7], [-0.155, -0.11, -0.05]),  # staggered, all tubes moved
     ("test", [-1.0, 1.2, 0.1], [-0.21, -0.17, -0.11]),  # tubes mostly withdrawn
     ("test", [0.2, 0.9, -2.2], [-0.06, -0.04, -0.02]),  # tubes far out, curved parts exposed
-    ("helix", [0.3, -0.8], [-0.08, -0.03]),  # a helical inner tube
-    ("helix", [2.0, 0.5], [-0.02, -0.01]),  # helix exposed
+    # The helical robot compiles its own programs (~40 s): run with -m slow.
+    pytest.param("helix", [0.3, -0.8], [-0.08, -0.03], marks=pytest.mark.slow),  # inner helix
+    pytest.param("helix", [2.0, 0.5], [-0.02, -0.01], marks=pytest.mark.slow),  # helix exposed
 ]
 
 

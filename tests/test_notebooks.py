@@ -14,8 +14,9 @@ import pytest
 NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 #: Notebooks whose kernels compile for a minute or more each, executed with `-m slow` only:
 #: what they show is tested by test_design, test_ik/test_workspace, test_stability,
-#: test_loads and test_force. The others run by default.
+#: test_loads, test_force and test_calibrate. The others run by default.
 HEAVY = {
+    "calibration",
     "design_optimisation",
     "workspace_and_ik",
     "stability_and_snapping",

@@ -125,10 +125,15 @@ def test_reference_case_with_three_equilibria():
     np.testing.assert_allclose(nearest.tip_position, refs[2]["tip_position_m"], atol=1e-6)
 
 
-UNIQUE = [c for c in reference_cases() if c["name"][:3] in ("c01", "c10")]
+UNIQUE = [
+    # c10 (three tubes): ~30 s more of compilation, run with -m slow.
+    pytest.param(c, id=c["name"], marks=[pytest.mark.slow] if c["name"][:3] == "c10" else [])
+    for c in reference_cases()
+    if c["name"][:3] in ("c01", "c10")
+]
 
 
-@pytest.mark.parametrize("case", UNIQUE, ids=[c["name"] for c in UNIQUE])
+@pytest.mark.parametrize("case", UNIQUE)
 def test_unique_cases_have_exactly_one_stable_equilibrium(case):
     robot = reference_robot(case)
     found = cj.equilibria(
