@@ -112,6 +112,10 @@ def main():
 
     size = SIZES[args.size]
     report = suite.run(args, size)
+    from benchmarks import cli_latency
+
+    report["cli"] = cli_latency.run(repeats=1 if args.size == "tiny" else 3)
+    cli_latency.report(report["cli"])
     if args.calibration:
         from benchmarks import calibration
 
