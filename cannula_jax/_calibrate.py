@@ -91,14 +91,15 @@ def _solve_keywords(options: dict, model: Model) -> dict:
     return kwargs
 
 
-def _solve_one(model: Model, a, b, guess, kwargs) -> Solution:
+def _solve_one(model: Model, a, b, guess, kwargs, branch: str = "stable") -> Solution:
+    """The equilibrium at commanded actuation (a, b), offsets applied, from `guess`."""
     return solve(
         model.robot,
         a + model.rotation_offset,
         b + model.translation_offset,
         initial_guess=guess,
         throw=False,
-        branch="stable",
+        branch=branch,
         **kwargs,
     )
 
@@ -228,15 +229,7 @@ class _Problem(eqx.Module):
         kwargs = _solve_keywords(self.options, model)
 
         def one(a, b, guess):
-            return solve(
-                model.robot,
-                a + model.rotation_offset,
-                b + model.translation_offset,
-                initial_guess=guess,
-                throw=False,
-                branch="nearest",
-                **kwargs,
-            )
+            return _solve_one(model, a, b, guess, kwargs, branch="nearest")
 
         solutions = jax.vmap(one)(self.rotations, self.translations, warm)
         predicted, frames = self.observe(model, solutions)

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._custom_types import Array, ArrayLike, Float
+from ._vector_field import hat
 
 
 class Registration(eqx.Module):
@@ -68,18 +69,6 @@ class Registration(eqx.Module):
     def rotation_vector(self) -> Float[Array, " 3"]:
         r"""$\log(R)^\vee$: the rotation's axis times its angle, rad."""
         return rotation_vector(self.rotation)
-
-
-def hat(w: Float[Array, " 3"]) -> Float[Array, "3 3"]:
-    r"""The skew matrix $\hat w$ with $\hat w v = w \times v$."""
-    zero = jnp.zeros_like(w[0])
-    return jnp.stack(
-        [
-            jnp.stack([zero, -w[2], w[1]]),
-            jnp.stack([w[2], zero, -w[0]]),
-            jnp.stack([-w[1], w[0], zero]),
-        ]
-    )
 
 
 def rotation_from_vector(w: Float[Array, " 3"]) -> Float[Array, "3 3"]:
