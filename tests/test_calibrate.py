@@ -14,7 +14,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import rotation_matrix, synthetic_measurements, tube, two_tube_near_threshold
+from helpers import (
+    rotation_matrix,
+    synthetic_measurements,
+    tube,
+    two_tube_near_threshold,
+    with_density,
+)
 
 import cannula_jax as cj
 from cannula_jax import _calibrate, _parameters
@@ -276,6 +282,38 @@ def test_a_known_tip_force_makes_the_common_modulus_identifiable(small_path):
             tip_force=force,
         )
     assert_recovered(cal, {"youngs_modulus:shared": truth})
+    assert cal.rms_error == pytest.approx(np.sqrt(3) * NOISE, rel=0.35)
+
+
+@pytest.mark.slow  # ~100 s: compiles the solve under gravity, its sweep and its Jacobian
+def test_a_tip_mass_under_gravity_is_recovered(small_path):
+    # The same path with the tubes' own weight and a 50 g tool at the tip, gravity across
+    # the robot: the tool's mass, started 30 % low, is recovered (density known).
+    robot, rotations, translation, _ = small_path
+    robot = with_density(robot)
+    gravity, mass = np.array([9.81, 0.0, 0.0]), 0.05
+    measured, _, _ = synthetic_measurements(
+        robot,
+        rotations,
+        translation,
+        noise=NOISE,
+        seed=6,
+        tip_force=mass * gravity,
+        gravity=gravity,
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", cj.IdentifiabilityWarning)
+        cal = cj.calibrate(
+            robot,
+            rotations,
+            translation,
+            measured,
+            fit=["tip_mass"],
+            tip_mass=0.7 * mass,
+            registration=False,
+            gravity=gravity,
+        )
+    assert_recovered(cal, {"tip_mass": mass})
     assert cal.rms_error == pytest.approx(np.sqrt(3) * NOISE, rel=0.35)
 
 
