@@ -85,16 +85,17 @@ def lanes(
     first_continued = W + P
     first_fallback = W + P + C
 
+    def is_continued(j):
+        return (j >= first_continued) & (j < first_fallback)
+
     def row(j):
-        continued = (j >= first_continued) & (j < first_fallback)
-        return jnp.where(continued, j - P, jnp.where(j >= first_fallback, j - C, j))
+        return jnp.where(is_continued(j), j - P, jnp.where(j >= first_fallback, j - C, j))
 
     def guess(e, j):
         return table[jnp.minimum(e, N - 1), jnp.minimum(row(j), K - 1)]
 
     def load_scale(j, t):
-        continued = (j >= first_continued) & (j < first_fallback)
-        return jnp.where(continued, (t + 1) / max(continuation, 1), 1.0).astype(dtype)
+        return jnp.where(is_continued(j), (t + 1) / max(continuation, 1), 1.0).astype(dtype)
 
     def step_one(e, x, scale):
         field, rotation, secs = problem(e, scale)
@@ -139,7 +140,7 @@ def lanes(
         it = lane["it"] + 1
         count = lane["count"] + busy
         converged = small & finite
-        continued = (j >= first_continued) & (j < first_fallback)
+        continued = is_continued(j)
         # A converged load step before the last goes on to the next, from where it is.
         next_load = busy & converged & continued & (t < continuation - 1)
         job_end = busy & ~next_load & (converged | ~finite | (it >= max_steps))

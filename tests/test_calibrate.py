@@ -256,6 +256,17 @@ def test_youngs_modulus_alone_is_not_identifiable_from_positions(small_path):
     assert cal.rms_error == pytest.approx(np.sqrt(3) * NOISE, rel=0.35)
 
 
+def fit_under_load(start, small_path, measured, fit, **options):
+    """`cj.calibrate` of the small path without registration, where a warning that the
+    fitted parameters are not identifiable is an error (the load makes them so)."""
+    _, rotations, translation, _ = small_path
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", cj.IdentifiabilityWarning)
+        return cj.calibrate(
+            start, rotations, translation, measured, fit=fit, registration=False, **options
+        )
+
+
 @pytest.mark.slow  # ~100 s: compiles the loaded solve, its sweep and its Jacobian
 def test_a_known_tip_force_makes_the_common_modulus_identifiable(small_path):
     # With a known load the deflection measures the stiffness itself, not only ratios: the
@@ -270,17 +281,7 @@ def test_a_known_tip_force_makes_the_common_modulus_identifiable(small_path):
     start = eqx.tree_at(
         lambda r: [t.youngs_modulus for t in r.tubes], robot, [jnp.asarray(1.25 * truth)] * 2
     )
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", cj.IdentifiabilityWarning)
-        cal = cj.calibrate(
-            start,
-            rotations,
-            translation,
-            measured,
-            fit=["youngs_modulus:shared"],
-            registration=False,
-            tip_force=force,
-        )
+    cal = fit_under_load(start, small_path, measured, ["youngs_modulus:shared"], tip_force=force)
     assert_recovered(cal, {"youngs_modulus:shared": truth})
     assert cal.rms_error == pytest.approx(np.sqrt(3) * NOISE, rel=0.35)
 
@@ -301,18 +302,9 @@ def test_a_tip_mass_under_gravity_is_recovered(small_path):
         tip_force=mass * gravity,
         gravity=gravity,
     )
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", cj.IdentifiabilityWarning)
-        cal = cj.calibrate(
-            robot,
-            rotations,
-            translation,
-            measured,
-            fit=["tip_mass"],
-            tip_mass=0.7 * mass,
-            registration=False,
-            gravity=gravity,
-        )
+    cal = fit_under_load(
+        robot, small_path, measured, ["tip_mass"], tip_mass=0.7 * mass, gravity=gravity
+    )
     assert_recovered(cal, {"tip_mass": mass})
     assert cal.rms_error == pytest.approx(np.sqrt(3) * NOISE, rel=0.35)
 
