@@ -60,7 +60,7 @@ import optimistix as optx
 
 from ._custom_types import Array, ArrayLike, Float
 from ._integrator import FixedSteps, static_substeps
-from ._parameters import Model, ParameterMap, build_model, parse_fit, solve_accepts
+from ._parameters import Model, ParameterMap, build_model, parse_fit
 from ._registration import Registration, kabsch, rotation_from_vector, rotation_vector
 from ._robot import Robot
 from ._solution import Solution
@@ -704,12 +704,6 @@ def _split_options(caller: str, solve_options: dict) -> dict:
                 "path, branch='stable' on the path and 'nearest' while fitting, throw=False); "
                 "leave it out."
             )
-    loads = [k for k in _LOAD_KEYWORDS if k in solve_options]
-    if loads and not solve_accepts(*loads):
-        raise ValueError(
-            f"{caller}: this version of cj.solve does not take {', '.join(loads)} yet "
-            "(loads come with the force-sensing issue)."
-        )
     dtype = jnp.result_type(float)
     options = {}
     for key, value in solve_options.items():

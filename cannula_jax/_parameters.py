@@ -31,7 +31,6 @@ user function's vector), and so on.
 """
 
 import difflib
-import inspect
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
@@ -569,11 +568,3 @@ def _shared(quantity: str, item: str, robot: Robot, add, claim) -> None:
         Parameter(label, quantity, "log", tuple(targets), factor=not same),
         b=initial[0] if same else 1.0,
     )
-
-
-def solve_accepts(*keywords: str) -> bool:
-    """Whether this version of `cj.solve` takes all of these keywords."""
-    from ._solve import solve
-
-    parameters = inspect.signature(solve).parameters
-    return all(k in parameters for k in keywords)
