@@ -33,6 +33,7 @@ def _robots():
     import cannula_jax as cj
 
     yield "test_robot", cj.examples.three_tube_test_robot(), None
+    yield "paper", cj.examples.paper_robot(), np.zeros(3)
 
     kappa = 14.0  # two equal 100 mm arcs behind 50 mm transmissions: lambda L^2 = 2.5
     tubes = [
@@ -50,18 +51,20 @@ def _timed(f):
     return out, time.perf_counter() - start
 
 
-def run(count: int, seed: int = 0) -> dict:
+def run(count: int, seed: int = 0, only=None) -> dict:
     import numpy as np
 
     import cannula_jax as cj
 
     report = {}
     for name, robot, fixed in _robots():
+        if only and name not in only:
+            continue
         if fixed is None:
             rotation, translation = cj.sample_actuations(robot, count, seed=seed, method="uniform")
         else:
             rng = np.random.default_rng(seed)
-            rotation = rng.uniform(-np.pi, np.pi, (count, 2))
+            rotation = rng.uniform(-np.pi, np.pi, (count, robot.num_tubes))
             translation = np.tile(fixed, (count, 1))
         # Compile outside the timing (one chunk size for all three calls).
         chunk = min(count, 4096)
@@ -120,9 +123,12 @@ def main(argv=None):
     parser.add_argument("--count", type=int, default=10_000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None)
+    parser.add_argument(
+        "--robots", nargs="*", default=None, help="test_robot, paper, two_tube_past_threshold"
+    )
     args = parser.parse_args(argv)
     _setup()
-    report = run(args.count, args.seed)
+    report = run(args.count, args.seed, args.robots)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(report, f, indent=1)

@@ -16,18 +16,28 @@ $\zeta_i^{(0)}(\phi) = \frac{1}{G_iJ_i}\int w_iu_{iy}\,ds = -\frac{1}{G_iJ_i}
 
 **Lumped torsion model.** Long transmissions wind up: the base angle $\phi_i$ is not the
 actuator's $\phi_i^0 = \alpha_i + \int_0^{-\beta_i}\tau_i$. Treating each tube as a torsion
-spring of length $\ell_i = -\beta_i + \ell_i^+$ (the transmission plus the part beyond
-$s = 0$; longer than the true compliance, so the model errs towards seeing several minima)
-gives the energy of $n$ angles
+spring of length $\ell_i = -\beta_i + \tfrac12\ell_i^+$ (the transmission plus half the
+part beyond $s = 0$, over which the bending torque is spread) gives the energy of $n$
+angles
 
 $$E_L(\phi) = \sum_i \frac{G_iJ_i}{2\ell_i}(\phi_i - \phi_i^0)^2 + E_b(\phi).$$
 
-For two equal, fully overlapping tubes it has several minima iff $\lambda L(L_t + L) > 1$,
-a little before the exact threshold $\sqrt\lambda L_t\tan\sqrt\lambda L = 1$ (Gilbert et al.
-2016) — which is the side to err on. Its local minima, found by Newton from a grid of
-relative angles and sorted by $E_L$, are the starts of [`solve`][]'s branch choice: the
-rigid guesses $\zeta^{(0)}(\phi^*)$ at each minimum $\phi^*$. Where $E_L$ has one minimum
-(most configurations) one Newton solve suffices.
+For two equal, fully overlapping tubes it has several minima iff
+$\lambda L(L_t + L/2) > 1$, always before the exact threshold
+$\sqrt\lambda L_t\tan\sqrt\lambda L = 1$ (Gilbert et al. 2016; at $L_t = 0$:
+$\sqrt\lambda L = \sqrt2$ against $\pi/2$, and $\lambda L L_t \to 1$ from below as
+$L_t/L \to \infty$), which is the side to err on. (The whole curved length, the earlier
+choice, saw several minima on 78 % of the paper robot's rotations, where 4 % have two
+stable equilibria; half of it sees 17 %, and on 2 000 random actuations of each benchmark
+robot the default is still the lowest-energy stable equilibrium every time:
+`benchmarks/branch_policy.py`.) Its local minima are the starts of [`solve`][]'s branch
+choice, lowest $E_L$ first: the rigid guesses $\zeta^{(0)}(\phi^*)$ at each minimum
+$\phi^*$. They are found by Newton from the discrete local minima of $E_L$ on a grid of
+relative angles (12 per angle for three tubes), each grid point at the common rotation that
+minimises the springs' energy exactly ($E_b$ depends on relative angles only); this finds
+the same lowest minimum as Newton from every point of a finer grid, at an eighth of the
+cost. Where $E_L$ has one minimum (most
+configurations) one Newton solve suffices.
 """
 
 import itertools
@@ -39,6 +49,10 @@ import numpy as np
 from ._integrator import integrate
 from ._shooting import base_twist, det, eliminate
 from ._vector_field import State
+
+
+#: The share of a tube's length beyond s = 0 that its lumped torsion spring counts.
+CURVED_SHARE = 0.5
 
 
 def coefficients(field, secs, integrator, substeps, active=None):
@@ -72,32 +86,33 @@ def coefficients(field, secs, integrator, substeps, active=None):
     return P, Q
 
 
-def bending_energy(P, Q, phi):
-    r"""$E_b(\phi)$ up to its constant."""
-    d = phi[:, None] - phi[None, :]
-    return -0.5 * jnp.sum(P * jnp.cos(d) - Q * jnp.sin(d))
+def bending_terms(P, Q, phi):
+    r"""$\nabla E_b$, $\nabla^2E_b$ and $E_b$ (up to its constant) at the angles `phi`, a list
+    of $n$ arrays of any one shape (every entry its own array, so that many points are
+    evaluated elementwise on contiguous vectors):
 
+    $$\frac{\partial E_b}{\partial\phi_i} = \sum_j P_{ij}\sin(\phi_i - \phi_j) +
+    Q_{ij}\cos(\phi_i - \phi_j),\qquad \frac{\partial^2 E_b}{\partial\phi_i\partial\phi_k}
+    = \delta_{ik}\sum_{j\ne i}A_{ij} - (1 - \delta_{ik})A_{ik},$$
 
-def bending_gradient(P, Q, phi):
-    r"""$\partial E_b/\partial\phi_i = \sum_j P_{ij}\sin(\phi_i - \phi_j) +
-    Q_{ij}\cos(\phi_i - \phi_j)$."""
-    d = phi[:, None] - phi[None, :]
-    return jnp.sum(P * jnp.sin(d) + Q * jnp.cos(d), axis=1)
-
-
-def bending_hessian(P, Q, phi):
-    r"""$\partial^2 E_b/\partial\phi_i\partial\phi_k = \delta_{ik}\sum_{j\ne i}A_{ij} -
-    (1 - \delta_{ik})A_{ik}$ with $A_{ij} = P_{ij}\cos(\phi_i-\phi_j) - Q_{ij}\sin(\phi_i -
-    \phi_j)$."""
-    d = phi[:, None] - phi[None, :]
-    off = 1.0 - jnp.eye(phi.shape[0], dtype=phi.dtype)
-    A = (P * jnp.cos(d) - Q * jnp.sin(d)) * off
-    return jnp.diag(jnp.sum(A, axis=1)) - A
+    with $A_{ij} = P_{ij}\cos(\phi_i-\phi_j) - Q_{ij}\sin(\phi_i - \phi_j)$."""
+    R = range(len(phi))
+    c = [jnp.cos(v) for v in phi]
+    sn = [jnp.sin(v) for v in phi]
+    # cos and sin of the differences from n cosines and sines.
+    cos = [[c[i] * c[j] + sn[i] * sn[j] for j in R] for i in R]
+    sin = [[sn[i] * c[j] - c[i] * sn[j] for j in R] for i in R]
+    A = [[P[i, j] * cos[i][j] - Q[i, j] * sin[i][j] for j in R] for i in R]
+    gradient = [sum(P[i, j] * sin[i][j] + Q[i, j] * cos[i][j] for j in R) for i in R]
+    hessian = [[sum(A[i][j] for j in R if j != i) if k == i else -A[i][k] for k in R] for i in R]
+    energy = -0.5 * sum(A[i][j] for i in R for j in R if j != i)
+    return gradient, hessian, energy
 
 
 def rigid_guess(field, P, Q, phi):
     r"""$\zeta^{(0)}(\phi) = -\nabla E_b(\phi) / GJ$."""
-    return -bending_gradient(P, Q, phi) / field.GJ
+    gradient, _, _ = bending_terms(P, Q, [phi[i] for i in range(phi.shape[0])])
+    return -jnp.stack(gradient) / field.GJ
 
 
 def actuator_angles(field, rotation):
@@ -113,7 +128,8 @@ def relative_grid(num_tubes: int, per_tube: int) -> np.ndarray:
 
 
 def grid_size(num_tubes: int) -> int:
-    return {1: 1, 2: 8, 3: 6}.get(num_tubes, 4)
+    """Grid points per relative angle of the lumped search."""
+    return {1: 1, 2: 32, 3: 12, 4: 8}.get(num_tubes, 5)
 
 
 def lumped_minima(field, rotation, P, Q, count: int, iterations: int = 12):
@@ -126,44 +142,67 @@ def lumped_minima(field, rotation, P, Q, count: int, iterations: int = 12):
     n = field.n
     phi0 = actuator_angles(field, rotation)
     dtype = phi0.dtype
-    length = -field.translation + jnp.maximum(field.tips, 0.0)
+    length = -field.translation + CURVED_SHARE * jnp.maximum(field.tips, 0.0)
     spring = field.GJ / jnp.maximum(length, 1e-3 * jnp.max(length))
     rho = jnp.sqrt(P**2 + Q**2) * (1.0 - jnp.eye(n, dtype=dtype))
     lipschitz = jnp.max(spring) + 2.0 * jnp.max(jnp.sum(rho, axis=1))
 
-    def energy(d):
-        return 0.5 * jnp.sum(spring * d**2) + bending_energy(P, Q, phi0 + d)
+    # Each entry of the small n x n algebra is its own array over the grid's points
+    # (unrolled), so the search is elementwise work on contiguous vectors.
+    R = range(n)
 
-    def grad(d):
-        return spring * d + bending_gradient(P, Q, phi0 + d)
-
-    def hess(d):
-        return jnp.diag(spring) + bending_hessian(P, Q, phi0 + d)
+    def local(d):
+        """Gradient, Hessian (lists of arrays) and value of $E_L$ at the offsets `d`."""
+        gb, Hb, Eb = bending_terms(P, Q, [phi0[i] + d[i] for i in R])
+        g = [spring[i] * d[i] + gb[i] for i in R]
+        H = [[Hb[i][k] + (spring[i] if k == i else 0.0) for k in R] for i in R]
+        return g, H, Eb + sum(0.5 * spring[i] * d[i] ** 2 for i in R)
 
     def positive_definite(H):
-        return jnp.all(
-            jnp.stack(
-                [det([[H[i, j] for j in range(k)] for i in range(k)]) > 0 for k in range(1, n + 1)]
-            )
-        )
+        leading = [det([row[:k] for row in H[:k]]) > 0 for k in range(1, n + 1)]
+        out = leading[0]
+        for more in leading[1:]:
+            out = out & more
+        return out
 
     def newton(d, _):
-        g, H = grad(d), hess(d)
-        step, _ = eliminate(
-            [[H[i, j] for j in range(n)] for i in range(n)], [g[i] for i in range(n)]
-        )
-        step = jnp.stack(step)
-        step = jnp.where(positive_definite(H) & jnp.all(jnp.isfinite(step)), step, g / lipschitz)
-        return d - jnp.clip(step, -0.5, 0.5), None
+        g, H, _ = local(d)
+        step, _ = eliminate(H, g)
+        ok = positive_definite(H)
+        for value in step:
+            ok = ok & jnp.isfinite(value)
+        step = [jnp.where(ok, st, gi / lipschitz) for st, gi in zip(step, g)]
+        return [di - jnp.clip(st, -0.5, 0.5) for di, st in zip(d, step)], None
 
-    starts = jnp.asarray(relative_grid(n, grid_size(n)), dtype)
-    ends = jax.vmap(lambda d: jax.lax.scan(newton, d, None, length=iterations)[0])(starts)
-    energies = jax.vmap(energy)(ends)
-    g = jax.vmap(grad)(ends)
+    # The lumped energy on a grid of relative angles (tube 1 at phi^0); Newton runs only
+    # from the grid's discrete local minima (periodic neighbours), lowest first.
+    # The bending energy depends on the relative angles only, so each grid point gets the
+    # common rotation that minimises the springs' energy exactly.
+    per = grid_size(n)
+    relative = jnp.asarray(relative_grid(n, per), dtype)
+    grid = relative - (relative @ spring / jnp.sum(spring))[:, None]
+    _, _, on_grid = local([grid[:, i] for i in R])
+    if n > 1:
+        table = on_grid.reshape((per,) * (n - 1))
+        lowest = jnp.ones(table.shape, bool)
+        for axis in range(n - 1):
+            for shift in (1, -1):
+                lowest = lowest & (table <= jnp.roll(table, shift, axis=axis))
+        lowest = lowest.reshape(-1)
+    else:
+        lowest = jnp.ones(1, bool)
+    # Twice as many as wanted: two grid minima may lead to one minimum.
+    pick = jnp.argsort(jnp.where(lowest, on_grid, jnp.inf))[: min(2 * count, grid.shape[0])]
+    starts = grid[pick]
+    d, _ = jax.lax.scan(newton, [starts[:, i] for i in R], None, length=iterations)
+    g, H, energies = local(d)
     scale = jnp.max(spring)
-    minimum = jax.vmap(lambda d: positive_definite(hess(d)))(ends) & (
-        jnp.max(jnp.abs(g), axis=1) < 1e-6 * scale
+    minimum = (
+        lowest[pick]
+        & positive_definite(H)
+        & (jnp.max(jnp.abs(jnp.stack(g)), axis=0) < 1e-6 * scale)
     )
+    ends = jnp.stack(d, axis=1)  # (starts, n)
     order = jnp.argsort(jnp.where(minimum, energies, jnp.inf))
     ends, minimum = ends[order], minimum[order]
     # A minimum is new unless an earlier (lower) one lies within 0.05 rad of it.
@@ -212,9 +251,8 @@ def start_table(field, rotation, secs, integrator, substeps, count: int, active=
 
 def base_moment_guess(field):
     r"""The bending moment unknowns for the loads acting on the *straight* robot:
-        $m(0) = l + e_3	imesig(\ell_1 f + g\sum_i
-    ho_iA_i\ell_i^2/2ig)$ (the moment of the
-        loads about the base, first order in the deflection), over $\sum E_iI_i$."""
+    $m(0) = l + e_3\times\big(\ell_1 f + g\sum_i\rho_iA_i\ell_i^2/2\big)$ (the moment of
+    the loads about the base, first order in the deflection), over $\sum E_iI_i$."""
     loads = field.loads
     reach = jnp.maximum(field.tips, 0.0)
     lever = reach[0] * loads.tip_force + loads.gravity * jnp.sum(field.line_mass * reach**2) / 2

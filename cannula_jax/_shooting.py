@@ -308,13 +308,72 @@ def shoot(
         active=active,
         differentiable=differentiable,
     )
+    jacobian = jacobian_of(T1)
+    # The focal determinant keeps its sign through an even number of focal points at
+    # once (a round column buckles in two planes together); the boundary form sees them.
+    form = boundary_form_pivot(field, y1, T1, jacobian)
+    margin = jnp.where((margin > 0) & (form < -_FORM_TOLERANCE), form, margin)
     return Shot(
         end=y1,
-        jacobian=jacobian_of(T1),
+        jacobian=jacobian,
         margin=margin,
         saved=None if ys is None else ys[0],
         tangents=T1,
     )
+
+
+#: How negative the normalised boundary form's smallest pivot must be to override the
+#: focal determinant (round-off on a stable root is far smaller).
+_FORM_TOLERANCE = 1e-6
+
+
+def boundary_form(field: Field, y: State, T: State, jacobian):
+    r"""The second variation on the Jacobi fields at the tip, a `(k, k)` symmetric matrix.
+
+    Along the solutions of the shooting family the potential energy's first variation is
+    the boundary term of the tip conditions, $\delta\Pi = \sum_r g_r\,w_r\,c_r$ with
+    $g$ the configuration paired with condition $r$ (tube $i$'s twist $\psi_i$ at its own
+    tip for the torsion conditions, the bending rotation of $F$ at $\ell_1$,
+    $\mathrm{vee}(F^\top\delta F)_{xy}$, for the moment conditions) and $w = (G_iJ_i, S,
+    S)$ undoing the conditions' scaling. At a root ($c = 0$) its Hessian is therefore
+    $H = G^\top W J$ with $G = \partial g/\partial x$ and $J = \partial c/\partial x$:
+    the second variation restricted to the Jacobi fields. A stable equilibrium has $H$
+    positive semi-definite (it is a minimum on that family too); returned symmetrised.
+    """
+    c, sn = y.cos[None, :], y.sin[None, :]
+    twist = (c * T.sin - sn * T.cos) / (c**2 + sn**2)  # (k, n): d psi_i / d x_j
+    rows = [twist.T]
+    weights = [field.GJ]
+    if field.loaded:
+        # F^T dF = hat(theta): the body-frame rotation of each tangent direction.
+        body = jnp.einsum("ab,jac->jbc", y.frame, T.frame)
+        theta_xy = jnp.stack([body[:, 2, 1], body[:, 0, 2]])  # (2, k)
+        rows.append(theta_xy)
+        weights.append(jnp.broadcast_to(bending_scale(field), (2,)))
+    G = jnp.concatenate(rows)
+    W = jnp.concatenate(weights)
+    H = G.T @ (W[:, None] * jacobian)
+    return 0.5 * (H + H.T)
+
+
+def boundary_form_pivot(field: Field, y: State, T: State, jacobian):
+    """The smallest pivot of the Jacobi-scaled boundary form ($LDL^\top$ without
+    pivoting, unrolled): in $(0, 1]$ iff it is positive definite, clipped to $[-1, 1]$."""
+    H = boundary_form(field, y, T, jacobian)
+    d = jnp.abs(jnp.diagonal(H))
+    floor = jnp.maximum(jnp.max(d), jnp.finfo(H.dtype).tiny) * 1e-12
+    scale = jax.lax.rsqrt(jnp.maximum(d, floor))
+    a = _rows(H * scale[:, None] * scale[None, :])
+    k = len(a)
+    smallest = jnp.ones_like(a[0][0])
+    for j in range(k):
+        pivot = a[j][j]
+        smallest = jnp.minimum(smallest, pivot)
+        safe = jnp.where(jnp.abs(pivot) > 1e-300, pivot, 1e-300)
+        for i in range(j + 1, k):
+            factor = a[i][j] / safe
+            a[i] = [a[i][m] - factor * a[j][m] for m in range(k)]
+    return jnp.clip(smallest, -1.0, 1.0)
 
 
 def total_energy(field: Field, x, end: State):

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import assert_close, tube
+from helpers import assert_close, tube, two_tube_near_threshold
 
 import cannula_jax as cj
 
@@ -109,3 +109,29 @@ def test_rigid_guess_from_the_coefficient_matrices_is_the_rigid_integration(test
             expected = -end.torque / field.GJ
             got = _guess.rigid_guess(field, P, Q, phi)
             assert_close("rigid guess", got, expected, atol=tol * float(jnp.max(jnp.abs(expected))))
+
+
+def test_lumped_model_sees_two_minima_past_its_closed_form_threshold():
+    # Two equal, fully overlapping arcs at a relative rotation of pi: the lumped energy
+    # 1/2 k_1 d_1^2 + 1/2 k_2 d_2^2 + P_12 cos(d_1 - d_2), k_i = G_iJ_i / (L_t + L/2), has
+    # its symmetric point as a saddle (and two minima beside it) iff
+    # lambda L (L_t + L/2) > 1; both sides of that line, with and without transmissions.
+    from cannula_jax import _guess, _integrator, _shooting, _vector_field
+
+    L = 0.1
+    for transmission in (0.0, 0.05):
+        # The exact snapping threshold is above the lumped one; choose lambda from the
+        # lumped line.
+        _, _, lam_exact = two_tube_near_threshold(1.0, transmission=transmission)
+        lumped = 1.0 / (L * (transmission + L / 2))
+        assert lumped < lam_exact
+        for factor, expected in ((0.8, 1), (1.25, 2)):
+            fraction = factor * lumped / lam_exact
+            robot, translation, lam = two_tube_near_threshold(fraction, transmission=transmission)
+            assert_close("lambda", lam * L * (transmission + L / 2), factor, atol=1e-9)
+            field = _vector_field.Field(robot, translation)
+            secs = _shooting.stacked_sections(robot, translation)
+            integrator = _integrator.FixedSteps()
+            P, Q = _guess.coefficients(field, secs, integrator, integrator.substeps(robot))
+            _, valid = _guess.lumped_minima(field, jnp.asarray([0.0, np.pi]), P, Q, 4)
+            assert int(np.sum(valid)) == expected, (transmission, factor)

@@ -180,23 +180,47 @@ def test_stability_margin_of_a_column_is_eulers(bundle):
         assert_close(f"margin at {fraction} P_E", sol.stability_margin, expected, atol=1e-6)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: stability_margin = min over saved points of det(dc/dx) cannot see a double "
-    "conjugate point (both bending planes of a round column buckle at once: det = "
-    "cos(kl)^2 touches zero without changing sign), nor a pair of close ones, so a column "
-    "past Euler's load is reported stable (an independent second variation has two "
-    "negative eigenvalues there).",
-)
 def test_a_column_past_eulers_load_is_unstable(bundle):
+    # Both bending planes buckle at once, so the focal determinant cos(k l)^2 touches zero
+    # without changing sign; the boundary form (the second variation on the Jacobi fields)
+    # has the two negative eigenvalues of an independent second variation.
     robot, translation = bundle
     EI, _ = bundle_properties(robot)
-    P = 1.2 * np.pi**2 * EI / (4 * 0.1**2)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", cj.UnstableEquilibriumWarning)
-        sol = solve(robot, [0.0, 0.0, 0.0], translation, f=[0.0, 0.0, -P])
-    assert_close("straight", sol.tip_position, [0.0, 0.0, 0.1], atol=1e-12)
-    assert not sol.stable
+    euler = np.pi**2 * EI / (4 * 0.1**2)
+    for fraction in (1.2, 2.5):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", cj.UnstableEquilibriumWarning)
+            sol = solve(robot, [0.0, 0.0, 0.0], translation, f=[0.0, 0.0, -fraction * euler])
+        assert_close("straight", sol.tip_position, [0.0, 0.0, 0.1], atol=1e-12)
+        assert not sol.stable, fraction
+        assert sol.stability_margin < 0
+
+
+def test_boundary_form_of_a_column_is_the_closed_form(bundle):
+    # Jacobi fields of a straight column under P: theta = (S x / EI) sin(k s) / k and
+    # mu = S x cos(k s) per bending plane, S = EI, so the bending block of H = G^T W J is
+    # S^2 sin(k l) cos(k l) / (k EI) on the diagonal; the torsion block of three flush tubes
+    # with transmissions is diag(G_i J_i (l - beta_i)).
+    from cannula_jax import _integrator, _loads, _shooting, _vector_field
+
+    robot, translation = bundle
+    EI, _ = bundle_properties(robot)
+    GJ = np.asarray(robot.torsional_stiffness)
+    integrator = _integrator.FixedSteps()
+    substeps = integrator.substeps(robot)
+    secs = _shooting.stacked_sections(robot, translation)
+    rotation = jnp.zeros(3)
+    for fraction in (0.5, 1.5):
+        P = fraction * np.pi**2 * EI / (4 * 0.1**2)
+        loads = _loads.make_loads("test", robot, jnp.asarray([0.0, 0.0, -P]), None, None, jnp.float64)
+        field = _vector_field.Field(robot, translation, loads)
+        x = jnp.zeros(5)
+        shot = _shooting.shoot(field, rotation, x, secs, integrator, substeps, tangents=True)
+        H = np.asarray(_shooting.boundary_form(field, shot.end, shot.tangents, shot.jacobian))
+        k = np.sqrt(P / EI)
+        bending = EI * np.sin(k * 0.1) * np.cos(k * 0.1) / k
+        expected = np.diag(np.concatenate([GJ * (0.1 - np.asarray(translation)), [bending] * 2]))
+        assert_close(f"H at {fraction} P_E", H, expected, atol=1e-8 * np.max(np.abs(expected)))
 
 
 # --- Independent solutions: the reference cases and SciPy ----------------------------------
