@@ -50,7 +50,6 @@ from ._integrator import integrate
 from ._shooting import base_twist, det, eliminate
 from ._vector_field import State
 
-
 #: The share of a tube's length beyond s = 0 that its lumped torsion spring counts.
 CURVED_SHARE = 0.5
 

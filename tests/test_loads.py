@@ -212,7 +212,9 @@ def test_boundary_form_of_a_column_is_the_closed_form(bundle):
     rotation = jnp.zeros(3)
     for fraction in (0.5, 1.5):
         P = fraction * np.pi**2 * EI / (4 * 0.1**2)
-        loads = _loads.make_loads("test", robot, jnp.asarray([0.0, 0.0, -P]), None, None, jnp.float64)
+        loads = _loads.make_loads(
+            "test", robot, jnp.asarray([0.0, 0.0, -P]), None, None, jnp.float64
+        )
         field = _vector_field.Field(robot, translation, loads)
         x = jnp.zeros(5)
         shot = _shooting.shoot(field, rotation, x, secs, integrator, substeps, tangents=True)
