@@ -311,8 +311,13 @@ def shoot(
     jacobian = jacobian_of(T1)
     # The focal determinant keeps its sign through an even number of focal points at
     # once (a round column buckles in two planes together); the boundary form sees them.
+    # A world-fixed tip moment is not conservative in three dimensions (no potential whose
+    # Hessian that would be), so the form is read only without one.
     form = boundary_form_pivot(field, y1, T1, jacobian)
-    margin = jnp.where((margin > 0) & (form < -_FORM_TOLERANCE), form, margin)
+    override = (margin > 0) & (form < -_FORM_TOLERANCE)
+    if loaded:
+        override = override & jnp.all(field.loads.tip_moment == 0)
+    margin = jnp.where(override, form, margin)
     return Shot(
         end=y1,
         jacobian=jacobian,
@@ -328,27 +333,29 @@ _FORM_TOLERANCE = 1e-6
 
 
 def boundary_form(field: Field, y: State, T: State, jacobian):
-    r"""The second variation on the Jacobi fields at the tip, a `(k, k)` symmetric matrix.
+    r"""The second variation on the family of shooting solutions at a root, `(k, k)`.
 
-    Along the solutions of the shooting family the potential energy's first variation is
-    the boundary term of the tip conditions, $\delta\Pi = \sum_r g_r\,w_r\,c_r$ with
-    $g$ the configuration paired with condition $r$ (tube $i$'s twist $\psi_i$ at its own
-    tip for the torsion conditions, the bending rotation of $F$ at $\ell_1$,
-    $\mathrm{vee}(F^\top\delta F)_{xy}$, for the moment conditions) and $w = (G_iJ_i, S,
-    S)$ undoing the conditions' scaling. At a root ($c = 0$) its Hessian is therefore
-    $H = G^\top W J$ with $G = \partial g/\partial x$ and $J = \partial c/\partial x$:
-    the second variation restricted to the Jacobi fields. A stable equilibrium has $H$
-    positive semi-definite (it is a minimum on that family too); returned symmetrised.
+    Along that family the potential energy's first variation is a boundary term at the
+    tip $\ell_1$, the tip conditions paired with the configuration they act on:
+    $\delta\Pi = \sum_r g_r\,w_r\,c_r$, with $w = (G_iJ_i, S, S)$ undoing the conditions'
+    scaling, $g_i = \delta\psi_i + \theta_z$ the rotation of tube $i$ about the tangent
+    (its twist relative to $F$, frozen past its own tip, plus $F$'s turn), and
+    $g_{n+1,n+2} = \theta_{xy}$ the bending rotation, where $F^\top\delta F = \hat\theta$ at
+    $\ell_1$ (a tube that has ended still carries its frozen torque to $\ell_1$ in the
+    family, so its pairing is read there too). At a root ($c = 0$) the Hessian is
+    therefore $H = G^\top W J$, $G = \partial g/\partial x$, $J = \partial c/\partial x$:
+    matched to the autodiff Hessian of $\Pi$ to 1e-8 on the staggered test robot under
+    loads. A stable equilibrium is a minimum on that family too, so $H$ is positive
+    semi-definite there; returned symmetrised. Without loads there is no frame and
+    $g_i = \delta\psi_i$.
     """
     c, sn = y.cos[None, :], y.sin[None, :]
     twist = (c * T.sin - sn * T.cos) / (c**2 + sn**2)  # (k, n): d psi_i / d x_j
     rows = [twist.T]
     weights = [field.GJ]
     if field.loaded:
-        # F^T dF = hat(theta): the body-frame rotation of each tangent direction.
-        body = jnp.einsum("ab,jac->jbc", y.frame, T.frame)
-        theta_xy = jnp.stack([body[:, 2, 1], body[:, 0, 2]])  # (2, k)
-        rows.append(theta_xy)
+        body = jnp.einsum("ab,jac->jbc", y.frame, T.frame)  # hat(theta), (k, 3, 3)
+        rows = [(twist + body[:, 1, 0][:, None]).T, jnp.stack([body[:, 2, 1], body[:, 0, 2]])]
         weights.append(jnp.broadcast_to(bending_scale(field), (2,)))
     G = jnp.concatenate(rows)
     W = jnp.concatenate(weights)

@@ -79,7 +79,10 @@ class Solution(eqx.Module):
     - `stable`: bool, whether the equilibrium is a strict local minimum of the energy
       (the conjugate-point test of `_stability`; False if not converged).
     - `stability_margin`: $\min_\ell \det\partial c(\ell)/\partial x$, positive iff
-      stable, 1 for a straight robot, 0 where equilibria fold; differentiable.
+      stable, 1 for a straight robot, 0 where equilibria fold; differentiable. Where that
+      is positive but the boundary form at the root is not positive definite (an even
+      number of focal points at once, see `_stability`), the form's smallest scaled pivot,
+      in $[-1, 0)$.
     - `multistable`: bool, whether the branch choice saw another stable equilibrium at this
       actuation (so the robot may rest on either; see `branch` in [`solve`][]).
     - `error_estimate`: the tip's discretisation error, m, estimated by step doubling at

@@ -53,6 +53,15 @@ $\mu$: the load-free moment is a constant world vector, so in coordinates that s
 unknowns into torsions with zero net torque and the three components of $m(0)$ the
 Jacobian is block-triangular with a rotation (determinant 1) in the moment block.
 
+**Even numbers of focal points.** $\mu$ keeps its sign where two focal points coincide
+(a round column past Euler's load buckles in both bending planes at once: $\mu =
+\cos^2 k\ell$). At the root the index is also read from the *boundary form* $H$ of
+`_shooting.boundary_form`, the Hessian of the potential energy on the family of shooting
+solutions; a negative eigenvalue there is a direction of negative second variation, so
+the equilibrium is unstable whatever $\mu$ says. The margin is then $H$'s smallest pivot
+(scaled to a unit diagonal, in $[-1, 0)$). A dead tip moment has no potential, so with one
+only $\mu$ is read.
+
 **Where it is computed.** The Jacobi fields are the tangents of the variational
 equations that Newton's method integrates anyway (`_shooting.shoot`): the margin is folded
 over the saved points of that pass, so it costs nothing extra during a search and one

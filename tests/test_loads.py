@@ -755,3 +755,32 @@ def test_load_sweep_past_a_fold_snaps_to_the_other_buckled_state(pair):
     assert margin[snap - 1] < 0.2 * margin[start - 1]
     assert np.all(np.diff(margin[snap:]) > 0)
     assert np.all(path.continued_margin[start:snap] == path.stability_margin[start:snap])
+
+
+def test_boundary_form_is_the_hessian_of_the_potential_energy(robot):
+    # Along the shooting solutions the potential energy Pi(x) (elastic energy of the
+    # states plus the transmissions, minus the work of the loads) has its Hessian at a root
+    # equal to the boundary form that the stability test reads from the tangents.
+    from cannula_jax import _integrator, _loads, _shooting
+    from cannula_jax._solve import prepare
+
+    a, b, f, _, g = CONFIGS[0]
+    sol = solve(robot, a, b, f=f, g=g)
+    scale = sum(float(t.bending_stiffness) for t in robot.tubes)
+    x = jnp.concatenate([sol.base_twist_rate, sol.base_moment[:2] / scale])
+    loads = _loads.make_loads("test", robot, jnp.asarray(f), None, jnp.asarray(g), jnp.float64)
+    _, _, rotation, field, secs = prepare(robot, jnp.asarray(a), jnp.asarray(b), loads)
+    integrator = _integrator.FixedSteps()
+    substeps = integrator.substeps(robot)
+
+    def potential(x):
+        end = _shooting.shoot(field, rotation, x, secs, integrator, substeps, energy=True).end
+        elastic, work = _shooting.total_energy(field, x, end)
+        return elastic - work
+
+    expected = jax.hessian(potential)(x)
+    shot = _shooting.shoot(field, rotation, x, secs, integrator, substeps, tangents=True)
+    H = _shooting.boundary_form(field, shot.end, shot.tangents, shot.jacobian)
+    # Measured: 5e-9 relative (the root's tolerance).
+    assert_close("H", H, expected, atol=1e-6 * float(jnp.max(jnp.abs(expected))))
+    assert np.all(np.linalg.eigvalsh(np.asarray(H)) > 0) and sol.stable
