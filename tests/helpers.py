@@ -4,6 +4,7 @@ import json
 import pathlib
 import warnings
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
@@ -291,3 +292,27 @@ def synthetic_measurements(
     added = noise * np.random.default_rng(seed).standard_normal(point.shape)
     measured = point @ np.asarray(rotation).T + np.asarray(translation) + added
     return measured, np.asarray(rotation) @ frame, added
+
+
+#: Measurement noise of the synthetic calibration data, m per coordinate.
+CALIBRATION_NOISE = 1e-4
+
+
+def scaled_curvatures(robot, factors):
+    return eqx.tree_at(
+        lambda r: [t.precurvature.curvatures for t in r.tubes],
+        robot,
+        [t.precurvature.curvatures * f for t, f in zip(robot.tubes, factors)],
+    )
+
+
+def assert_recovered(cal, truth: dict, sigmas=3.0):
+    """Every identifiable parameter named in `truth` within `sigmas` standard errors."""
+    for name, value in truth.items():
+        k = cal.names.index(name)
+        assert cal.identifiable[k], f"{name} not identifiable"
+        error = abs(cal.values[k] - value) / cal.standard_errors[k]
+        assert error < sigmas, (
+            f"{name}: fitted {cal.values[k]:.6g} +- {cal.standard_errors[k]:.2g}, true "
+            f"{value:.6g} ({error:.1f} standard errors)"
+        )
