@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._integrator import integrate
-from ._shooting import base_twist, det, eliminate
+from ._shooting import base_twist, eliminate, smallest_pivot
 from ._vector_field import State
 
 #: The share of a tube's length beyond s = 0 that its lumped torsion spring counts.
@@ -158,11 +158,7 @@ def lumped_minima(field, rotation, P, Q, count: int, iterations: int = 12):
         return g, H, Eb + sum(0.5 * spring[i] * d[i] ** 2 for i in R)
 
     def positive_definite(H):
-        leading = [det([row[:k] for row in H[:k]]) > 0 for k in range(1, n + 1)]
-        out = leading[0]
-        for more in leading[1:]:
-            out = out & more
-        return out
+        return smallest_pivot(H) > 0
 
     def newton(d, _):
         g, H, _ = local(d)

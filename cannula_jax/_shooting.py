@@ -363,16 +363,13 @@ def boundary_form(field: Field, y: State, T: State, jacobian):
     return 0.5 * (H + H.T)
 
 
-def boundary_form_pivot(field: Field, y: State, T: State, jacobian):
-    """The smallest pivot of the Jacobi-scaled boundary form ($LDL^\top$ without
-    pivoting, unrolled): in $(0, 1]$ iff it is positive definite, clipped to $[-1, 1]$."""
-    H = boundary_form(field, y, T, jacobian)
-    d = jnp.abs(jnp.diagonal(H))
-    floor = jnp.maximum(jnp.max(d), jnp.finfo(H.dtype).tiny) * 1e-12
-    scale = jax.lax.rsqrt(jnp.maximum(d, floor))
-    a = _rows(H * scale[:, None] * scale[None, :])
+def smallest_pivot(a):
+    """The smallest pivot of $LDL^\top$ without pivoting of a small symmetric matrix
+    given as nested lists (of scalars, or of arrays of one shape: elementwise): positive
+    iff the matrix is positive definite (the pivots are the ratios of its leading minors)."""
+    a = [list(row) for row in a]
     k = len(a)
-    smallest = jnp.ones_like(a[0][0])
+    smallest = a[0][0]
     for j in range(k):
         pivot = a[j][j]
         smallest = jnp.minimum(smallest, pivot)
@@ -380,7 +377,17 @@ def boundary_form_pivot(field: Field, y: State, T: State, jacobian):
         for i in range(j + 1, k):
             factor = a[i][j] / safe
             a[i] = [a[i][m] - factor * a[j][m] for m in range(k)]
-    return jnp.clip(smallest, -1.0, 1.0)
+    return smallest
+
+
+def boundary_form_pivot(field: Field, y: State, T: State, jacobian):
+    """The smallest pivot of the boundary form scaled to a unit diagonal: in $(0, 1]$
+    iff it is positive definite, clipped to $[-1, 1]$."""
+    H = boundary_form(field, y, T, jacobian)
+    d = jnp.abs(jnp.diagonal(H))
+    floor = jnp.maximum(jnp.max(d), jnp.finfo(H.dtype).tiny) * 1e-12
+    scale = jax.lax.rsqrt(jnp.maximum(d, floor))
+    return jnp.clip(smallest_pivot(_rows(H * scale[:, None] * scale[None, :])), -1.0, 1.0)
 
 
 def total_energy(field: Field, x, end: State):
