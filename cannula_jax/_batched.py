@@ -327,10 +327,7 @@ def solve_batch(
     loads = None
     if loaded:
         loads = Loads(
-            **{
-                k: np.zeros((batch, 3), dtype) if v is None else np.ascontiguousarray(v)
-                for k, v in load_rows.items()
-            }
+            **{k: None if v is None else np.ascontiguousarray(v) for k, v in load_rows.items()}
         )
     width = n + (2 if loaded else 0)
     guesses = None

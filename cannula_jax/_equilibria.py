@@ -129,10 +129,7 @@ def _multistart(
     batched_loads = None
     if loads is not None:
         batched_loads = type(loads)(
-            **{
-                k: jnp.zeros((m, 3), dtype) if v is None else jnp.asarray(v)
-                for k, v in load_rows.items()
-            }
+            **{k: None if v is None else jnp.asarray(v) for k, v in load_rows.items()}
         )
     shifts = jnp.asarray(start_shifts(n, _starts_per_tube(n, starts_per_tube)), dtype)
     table = _starts(

@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._integrator import integrate
+from ._loads import combined_force
 from ._shooting import base_twist, eliminate, smallest_pivot
 from ._vector_field import State
 
@@ -250,6 +251,12 @@ def base_moment_guess(field):
     the loads about the base, first order in the deflection), over $\sum E_iI_i$."""
     loads = field.loads
     reach = jnp.maximum(field.tips, 0.0)
-    lever = reach[0] * loads.tip_force + loads.gravity * jnp.sum(field.line_mass * reach**2) / 2
-    moment = loads.tip_moment[:2] + jnp.stack([-lever[1], lever[0]])
+    lever = combined_force(
+        None if loads.tip_force is None else reach[0] * loads.tip_force,
+        loads.gravity,
+        jnp.sum(field.line_mass * reach**2) / 2,
+    )
+    moment = jnp.stack([-lever[1], lever[0]])
+    if loads.tip_moment is not None:
+        moment = moment + loads.tip_moment[:2]
     return moment / jnp.sum(field.EI)

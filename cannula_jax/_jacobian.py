@@ -110,9 +110,6 @@ def _solve_with(robot, rotation, translation, loads, guess, options):
     kwargs = {}
     if loads is not None:
         kwargs = dict(tip_force=loads.tip_force, tip_moment=loads.tip_moment, gravity=loads.gravity)
-        # `solve` re-checks the densities; zero gravity on tubes without density is fine.
-        if any(t.density is None for t in robot.tubes):
-            kwargs.pop("gravity")
     return solve(
         robot, rotation, translation, initial_guess=guess, throw=False, **kwargs, **options
     )
@@ -246,10 +243,16 @@ def compliance(
     translation, loads = _resolve(
         "compliance", robot, rotation, translation, initial_guess, tip_force, tip_moment, gravity
     )
+    # The derivative is with respect to the whole tip wrench, so both of its parts are
+    # given loads (zero where the caller gave none); gravity only if it was given.
+    zero = jnp.zeros(3, jnp.result_type(float))
     if loads is None:
-        dtype = jnp.result_type(float)
-        zero = jnp.zeros(3, dtype)
-        loads = Loads(tip_force=zero, tip_moment=zero, gravity=zero)
+        loads = Loads(tip_force=zero, tip_moment=zero)
+    loads = Loads(
+        tip_force=zero if loads.tip_force is None else loads.tip_force,
+        tip_moment=zero if loads.tip_moment is None else loads.tip_moment,
+        gravity=loads.gravity,
+    )
     options = dict(
         integrator=integrator, rtol=rtol, atol=atol, max_steps=int(max_steps), **solve_options
     )

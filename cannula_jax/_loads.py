@@ -17,12 +17,17 @@ from ._custom_types import Array, Float
 
 
 class Loads(eqx.Module):
-    """Tip force (N), tip moment (N m) and gravity (m/s^2), world frame; every one an
-    array leaf (differentiable, vmappable)."""
+    """Tip force (N), tip moment (N m) and gravity (m/s^2), world frame; every one given is
+    an array leaf (differentiable, vmappable), and one not given is `None`.
 
-    tip_force: Float[Array, " 3"]
-    tip_moment: Float[Array, " 3"]
-    gravity: Float[Array, " 3"]
+    Which loads are given is static structure: the shooting carries each given load's
+    components in the moving frame (`_vector_field`), three numbers per load, and nothing
+    for the others. So a derivative with respect to a load needs that load given (a zero
+    vector is a load like any other)."""
+
+    tip_force: Float[Array, " 3"] | None = None
+    tip_moment: Float[Array, " 3"] | None = None
+    gravity: Float[Array, " 3"] | None = None
 
 
 def make_loads(caller: str, robot, tip_force, tip_moment, gravity, dtype) -> Loads | None:
@@ -33,7 +38,7 @@ def make_loads(caller: str, robot, tip_force, tip_moment, gravity, dtype) -> Loa
     values = {}
     for name, value in (("tip_force", tip_force), ("tip_moment", tip_moment), ("gravity", gravity)):
         if value is None:
-            values[name] = jnp.zeros(3, dtype)
+            values[name] = None
             continue
         if jnp.shape(value) != (3,):
             raise ValueError(
@@ -56,5 +61,17 @@ def make_loads(caller: str, robot, tip_force, tip_moment, gravity, dtype) -> Loa
 def internal_force(loads: Loads, line_mass, tips, present, s) -> Float[Array, " 3"]:
     r"""$n(s) = f + g\sum_i \rho_iA_i(\ell_i - s)$ over the tubes present at $s$
     (`present` is 1 where the tube reaches beyond `s`)."""
-    mass = jnp.sum(present * line_mass * (tips - s))
-    return loads.tip_force + loads.gravity * mass
+    return combined_force(loads.tip_force, loads.gravity, hanging_mass(line_mass, tips, present, s))
+
+
+def hanging_mass(line_mass, tips, present, s):
+    r"""$\sum_i \rho_iA_i(\ell_i - s)$ over the tubes present at $s$, kg: the mass beyond $s$."""
+    return jnp.sum(present * line_mass * (tips - s))
+
+
+def combined_force(tip_force, gravity, mass):
+    r"""$f + g\,M$ for the given loads (in any one frame), N; zero if neither is given."""
+    terms = [v for v in (tip_force, None if gravity is None else gravity * mass) if v is not None]
+    if not terms:
+        return jnp.zeros(3, jnp.result_type(mass))
+    return sum(terms[1:], terms[0])

@@ -54,6 +54,7 @@ import jax.numpy as jnp
 
 from ._custom_types import Array
 from ._integrator import AbstractIntegrator, integrate
+from ._loads import Loads
 from ._robot import Robot, sections
 from ._vector_field import Field, SectionData, State
 
@@ -104,12 +105,17 @@ def start_state(field: Field, rotation, x, *, kinematics=False, energy=False) ->
     psi0 = base_twist(field.robot, rotation, field.translation, zeta)
     zero = jnp.zeros_like(zeta[0])
     loaded = field.loaded
+    # F(0) = I: the loads' components in F's axes start as their world components.
+    loads = field.loads if loaded else Loads()
     return State(
         cos=jnp.cos(psi0),
         sin=jnp.sin(psi0),
         torque=field.GJ * zeta,
         moment=bending_scale(field) * x[n:] if loaded else None,
-        frame=jnp.eye(3, dtype=zero.dtype) if (loaded or kinematics) else None,
+        force=loads.tip_force,
+        gravity=loads.gravity,
+        tip_moment=loads.tip_moment,
+        frame=jnp.eye(3, dtype=zero.dtype) if kinematics else None,
         position=jnp.zeros(3, zero.dtype) if kinematics else None,
         twist=psi0 if kinematics else None,
         energy=zero if energy else None,
@@ -121,21 +127,29 @@ def conditions(field: Field, y: State):
     """The tip conditions $c(y)$ (linear in `y`; zero at an equilibrium)."""
     out = y.torque / field.GJ
     if field.loaded:
-        b = y.frame.T @ field.loads.tip_moment
         scale = bending_scale(field)
-        out = out.at[0].add(-b[2] / field.GJ[0])
-        out = jnp.concatenate([out, (y.moment - b[:2]) / scale])
+        moment = y.moment
+        if y.tip_moment is not None:
+            b = y.tip_moment  # F(l_1)^T l
+            out = out.at[0].add(-b[2] / field.GJ[0])
+            moment = moment - b[:2]
+        out = jnp.concatenate([out, moment / scale])
     return out
 
 
 def _shooting_part(y: State, loaded: bool, kinematic: bool = False) -> State:
     """The part of the state the tip conditions depend on (what tangents are needed of);
-    with `kinematic`, also the frame and position (for derivatives of the tip)."""
+    with `kinematic`, also the frame and position (for derivatives of the tip). With loads
+    the frame's tangents are kept whenever the frame is integrated: the boundary form
+    reads them."""
     return State(
         cos=y.cos,
         sin=y.sin,
         torque=y.torque,
         moment=y.moment,
+        force=y.force,
+        gravity=y.gravity,
+        tip_moment=y.tip_moment,
         frame=y.frame if (loaded or kinematic) else None,
         position=y.position if kinematic else None,
     )
@@ -149,6 +163,9 @@ def _join(part: State, full: State) -> State:
         sin=part.sin,
         torque=part.torque,
         moment=part.moment,
+        force=part.force,
+        gravity=part.gravity,
+        tip_moment=part.tip_moment,
         frame=pick(part.frame, full.frame),
         position=pick(part.position, full.position),
         twist=full.twist,
@@ -312,12 +329,16 @@ def shoot(
     # The focal determinant keeps its sign through an even number of focal points at
     # once (a round column buckles in two planes together); the boundary form sees them.
     # A world-fixed tip moment is not conservative in three dimensions (no potential whose
-    # Hessian that would be), so the form is read only without one.
-    form = boundary_form_pivot(field, y1, T1, jacobian)
-    override = (margin > 0) & (form < -_FORM_TOLERANCE)
-    if loaded:
-        override = override & jnp.all(field.loads.tip_moment == 0)
-    margin = jnp.where(override, form, margin)
+    # Hessian that would be), so the form is read only without one. With loads it needs
+    # the frame's tangents, which the Newton passes of the search do not carry (they carry
+    # the loads in F's axes instead): there the determinant alone decides, and the pass at
+    # the root (with the tip pose) reads the form.
+    if not loaded or T1.frame is not None:
+        form = boundary_form_pivot(field, y1, T1, jacobian)
+        override = (margin > 0) & (form < -_FORM_TOLERANCE)
+        if loaded and field.loads.tip_moment is not None:
+            override = override & jnp.all(field.loads.tip_moment == 0)
+        margin = jnp.where(override, form, margin)
     return Shot(
         end=y1,
         jacobian=jacobian,

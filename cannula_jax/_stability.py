@@ -60,7 +60,10 @@ Jacobian is block-triangular with a rotation (determinant 1) in the moment block
 solutions; a negative eigenvalue there is a direction of negative second variation, so
 the equilibrium is unstable whatever $\mu$ says. The margin is then $H$'s smallest pivot
 (scaled to a unit diagonal, in $[-1, 0)$). A dead tip moment has no potential, so with one
-only $\mu$ is read.
+only $\mu$ is read. With loads the form needs the frame's tangents, which the search's
+Newton passes do not integrate (they carry the loads in the moving frame instead, see
+`_vector_field`), so there the search's choice of a stable start reads $\mu$ alone, and the
+reported margin (from the pass at the root) reads both.
 
 **Where it is computed.** The Jacobi fields are the tangents of the variational
 equations that Newton's method integrates anyway (`_shooting.shoot`): the margin is folded

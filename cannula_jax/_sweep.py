@@ -179,9 +179,7 @@ def sweep(
     first = {name: None if v is None else v[0] for name, v in given.items()}
     loads = make_loads("sweep", robot, **first, dtype=dtype)
     if loads is not None:
-        loads = Loads(
-            **{name: jnp.zeros((k, 3), dtype) if v is None else v for name, v in given.items()}
-        )
+        loads = Loads(**given)
     rtol = default_tolerance(dtype) if rtol is None else float(rtol)
     atol = default_tolerance(dtype) if atol is None else float(atol)
     solutions, snapped, continued = _sweep(

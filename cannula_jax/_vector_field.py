@@ -40,10 +40,17 @@ $$\mu_x' = -M_y\,\textstyle\sum_i m_i + n_{F,y}, \qquad
 (the axial component of $m' = -p'\times n$ is $\sum_i m_i'$ by the torsion equations, so it
 is not integrated twice). Zero load keeps $\mu \equiv 0$ exactly.
 
+**Loads in the moving frame.** The shooting needs $F$ only through $F^\top f$, $F^\top g$
+(for $n_F = F^\top f + F^\top g\,\sum_i\rho_iA_i(\ell_i - s)_+$) and $F^\top l$ (the tip
+condition). For a world-fixed vector $v$, $(F^\top v)' = -\Omega\times F^\top v$, so each
+*given* load is carried as its three components in $F$'s axes instead of the nine of $F$
+(and their tangents, five per component with loads): the Newton pass is that much
+smaller. $F$ itself is integrated only for the backbone and the tip pose.
+
 **Energy.** The elastic energy density is
 $\sum_i \tfrac12 E_iI_i\big[(u_{ix}-\kappa_i)^2 + u_{iy}^2\big] + \tfrac12 m_i^2/(G_iJ_i)$;
-the work of the forces accumulates as $\int n\cdot p'\,ds = f\cdot p(\ell_1) +
-\sum_i\int_0^{\ell_i} q_i\cdot p\,ds$ (integration by parts).
+the work of the forces accumulates as $\int n\cdot p'\,ds = \int n_{F,z}\,ds =
+f\cdot p(\ell_1) + \sum_i\int_0^{\ell_i} q_i\cdot p\,ds$ (integration by parts).
 
 **Layout.** Per-tube quantities are `(n,)` arrays (under `vmap` over the lanes of the batched
 engine, `(lanes, n)`). The field integrates $\cos\psi_i$ and $\sin\psi_i$ directly, so it has
@@ -55,7 +62,7 @@ import jax
 import jax.numpy as jnp
 
 from ._custom_types import Array, Float, Scalar, TubeVector
-from ._loads import Loads, internal_force
+from ._loads import Loads, combined_force, hanging_mass
 from ._robot import Robot, tip_arc_lengths
 
 
@@ -77,7 +84,9 @@ class State(eqx.Module):
     - `cos`, `sin`: $\cos\psi_i$, $\sin\psi_i$ per tube. `torque`: $m_i$, N m.
     - `moment`: $(\mu_x, \mu_y)$, the bending part of the internal moment in $F$'s axes,
       N m (loaded problems only).
-    - `frame`: $F$, `(3, 3)` (loaded problems and backbones).
+    - `force`, `gravity`, `tip_moment`: $F^\top f$ (N), $F^\top g$ (m/s^2), $F^\top l$
+      (N m), the given loads in $F$'s axes (loaded problems; `None` for a load not given).
+    - `frame`: $F$, `(3, 3)` (tip pose and backbones).
     - `position`: $p$, m. `twist`: $\psi_i$, rad. `energy`: elastic energy so far, J.
       `work`: $\int n\cdot p'\,ds$ so far, J (loaded problems with energy).
     """
@@ -86,6 +95,9 @@ class State(eqx.Module):
     sin: TubeVector
     torque: TubeVector
     moment: Float[Array, " 2"] | None = None
+    force: Float[Array, " 3"] | None = None
+    gravity: Float[Array, " 3"] | None = None
+    tip_moment: Float[Array, " 3"] | None = None
     frame: Float[Array, "3 3"] | None = None
     position: Float[Array, " 3"] | None = None
     twist: TubeVector | None = None
@@ -153,10 +165,6 @@ class Field(eqx.Module):
         total = jnp.where(total > 0, total, jnp.ones_like(total))
         return w, total
 
-    def force(self, s, present) -> Float[Array, " 3"]:
-        """The internal force $n(s)$, world frame, N (see `_loads.internal_force`)."""
-        return internal_force(self.loads, self.line_mass, self.tips, present, s)
-
     def __call__(self, s, y: State, section: SectionData, rigid: bool = False) -> State:
         r"""$dy/ds$. With `rigid=True` the tubes are torsionally rigid ($GJ \to \infty$),
         which gives the first-order guesses of `_guess`."""
@@ -177,12 +185,16 @@ class Field(eqx.Module):
         rate = present * (tau if rigid else tau + y.torque / self.GJ)
         out = dict(cos=-y.sin * rate, sin=y.cos * rate, torque=-w * uy)
         F = y.frame
-        if y.moment is not None or y.work is not None:
-            force = self.force(s, present)
         if y.moment is not None:
             axial = jnp.sum(y.torque)
-            nF = F.T @ force
+            mass = hanging_mass(self.line_mass, self.tips, present, s)
+            nF = combined_force(y.force, y.gravity, mass)
             out["moment"] = jnp.stack([-My * axial + nF[1], Mx * axial - nF[0]])
+            # (F^T v)' = -Omega x F^T v for each world-fixed load v.
+            for name in ("force", "gravity", "tip_moment"):
+                v = getattr(y, name)
+                if v is not None:
+                    out[name] = jnp.stack([-My * v[2], Mx * v[2], My * v[0] - Mx * v[1]])
         if F is not None:
             zero = jnp.zeros_like(Mx)
             # F' = F hat(Mx, My, 0)
@@ -204,7 +216,7 @@ class Field(eqx.Module):
                 * (0.5 * self.EI * ((ux - kappa) ** 2 + uy**2) + 0.5 * y.torque**2 / self.GJ)
             )
         if y.work is not None:
-            out["work"] = force @ F[:, 2]
+            out["work"] = nF[2]
         return State(**out)
 
 

@@ -217,7 +217,9 @@ def test_boundary_form_of_a_column_is_the_closed_form(bundle):
         )
         field = _vector_field.Field(robot, translation, loads)
         x = jnp.zeros(5)
-        shot = _shooting.shoot(field, rotation, x, secs, integrator, substeps, tangents=True)
+        shot = _shooting.shoot(
+            field, rotation, x, secs, integrator, substeps, tangents=True, kinematics=True
+        )
         H = np.asarray(_shooting.boundary_form(field, shot.end, shot.tangents, shot.jacobian))
         k = np.sqrt(P / EI)
         bending = EI * np.sin(k * 0.1) * np.cos(k * 0.1) / k
@@ -779,7 +781,9 @@ def test_boundary_form_is_the_hessian_of_the_potential_energy(robot):
         return elastic - work
 
     expected = jax.hessian(potential)(x)
-    shot = _shooting.shoot(field, rotation, x, secs, integrator, substeps, tangents=True)
+    shot = _shooting.shoot(
+        field, rotation, x, secs, integrator, substeps, tangents=True, kinematics=True
+    )
     H = _shooting.boundary_form(field, shot.end, shot.tangents, shot.jacobian)
     # Measured: 5e-9 relative (the root's tolerance).
     assert_close("H", H, expected, atol=1e-6 * float(jnp.max(jnp.abs(expected))))
