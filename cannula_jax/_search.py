@@ -29,6 +29,10 @@ import jax.numpy as jnp
 
 from ._shooting import newton_step
 
+#: The relative step below which an intermediate load step of the continuation hands over
+#: to the next.
+LOAD_STEP_TOLERANCE = 1e-3
+
 
 def _take(tree, index):
     return jax.tree.map(lambda x: x[index], tree)
@@ -136,13 +140,15 @@ def lanes(
         busy = e < N
         ec = jnp.minimum(e, N - 1)
         j, t = lane["j"], lane["t"]
-        new, small, finite, margin, energy = step(ec, lane["x"], load_scale(j, t))
+        new, small, finite, margin, energy, delta = step(ec, lane["x"], load_scale(j, t))
         it = lane["it"] + 1
         count = lane["count"] + busy
         converged = small & finite
         continued = is_continued(j)
-        # A converged load step before the last goes on to the next, from where it is.
-        next_load = busy & converged & continued & (t < continuation - 1)
+        # A load step before the last only has to bring the next one within Newton's reach:
+        # it goes on to the next from where it is once its step is small, not converged.
+        close = jnp.all(jnp.abs(delta) < LOAD_STEP_TOLERANCE * (1.0 + jnp.abs(new)), axis=1)
+        next_load = busy & (converged | close & finite) & continued & (t < continuation - 1)
         job_end = busy & ~next_load & (converged | ~finite | (it >= max_steps))
         got = job_end & converged
         stable = got & (margin > 0)
