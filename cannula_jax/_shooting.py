@@ -98,8 +98,9 @@ def base_twist(robot: Robot, rotation, translation, zeta):
     return rotation - translation * zeta + builtin
 
 
-def start_state(field: Field, rotation, x, *, kinematics=False, energy=False) -> State:
-    """The state at $s = 0$ for the unknowns `x`."""
+def start_state(field: Field, rotation, x, *, kinematics=False, energy=False, turn=False) -> State:
+    """The state at $s = 0$ for the unknowns `x` (with `turn`, the zero state whose tangent
+    is the frame's rotation vector)."""
     n = field.n
     zeta = x[:n]
     psi0 = base_twist(field.robot, rotation, field.translation, zeta)
@@ -116,6 +117,7 @@ def start_state(field: Field, rotation, x, *, kinematics=False, energy=False) ->
         gravity=loads.gravity,
         tip_moment=loads.tip_moment,
         frame=jnp.eye(3, dtype=zero.dtype) if kinematics else None,
+        turn=jnp.zeros(3, zero.dtype) if turn else None,
         position=jnp.zeros(3, zero.dtype) if kinematics else None,
         twist=psi0 if kinematics else None,
         energy=zero if energy else None,
@@ -137,11 +139,10 @@ def conditions(field: Field, y: State):
     return out
 
 
-def _shooting_part(y: State, loaded: bool, kinematic: bool = False) -> State:
-    """The part of the state the tip conditions depend on (what tangents are needed of);
-    with `kinematic`, also the frame and position (for derivatives of the tip). With loads
-    the frame's tangents are kept whenever the frame is integrated: the boundary form
-    reads them."""
+def _shooting_part(y: State, kinematic: bool = False) -> State:
+    """The part of the state the tip conditions depend on (what tangents are needed of),
+    and `turn` if carried; with `kinematic`, also the frame and position (for derivatives
+    of the tip)."""
     return State(
         cos=y.cos,
         sin=y.sin,
@@ -150,7 +151,8 @@ def _shooting_part(y: State, loaded: bool, kinematic: bool = False) -> State:
         force=y.force,
         gravity=y.gravity,
         tip_moment=y.tip_moment,
-        frame=y.frame if (loaded or kinematic) else None,
+        frame=y.frame if kinematic else None,
+        turn=y.turn,
         position=y.position if kinematic else None,
     )
 
@@ -167,6 +169,7 @@ def _join(part: State, full: State) -> State:
         gravity=part.gravity,
         tip_moment=part.tip_moment,
         frame=pick(part.frame, full.frame),
+        turn=part.turn,
         position=pick(part.position, full.position),
         twist=full.twist,
         energy=full.energy,
@@ -265,6 +268,7 @@ def shoot(
     kinematic_tangents: bool = False,
     energy: bool = False,
     save: bool = False,
+    form: bool = True,
     active=None,
     differentiable: bool = True,
 ) -> Shot:
@@ -278,9 +282,12 @@ def shoot(
     loaded = field.loaded
     kinematic_tangents = kinematic_tangents and kinematics
     k = x.shape[0]
+    # The boundary form under loads needs the frame's tangents: as `turn` unless the
+    # frame's own tangents are carried anyway.
+    turn = tangents and form and loaded and not kinematic_tangents
 
     def start(x):
-        return start_state(field, rotation, x, kinematics=kinematics, energy=energy)
+        return start_state(field, rotation, x, kinematics=kinematics, energy=energy, turn=turn)
 
     if not tangents:
         y1, ys, _ = integrate(
@@ -295,7 +302,7 @@ def shoot(
         )
         return Shot(end=y1, saved=ys)
 
-    part = lambda y: _shooting_part(y, loaded, kinematic_tangents)  # noqa: E731
+    part = lambda y: _shooting_part(y, kinematic_tangents)  # noqa: E731
     y0, start_linear = jax.linearize(start, x)
     # The tangents in the k unit directions, stacked along a leading axis: the linearised
     # field is applied to all of them at once (as jax.jacfwd does), the primal once.
@@ -330,10 +337,9 @@ def shoot(
     # once (a round column buckles in two planes together); the boundary form sees them.
     # A world-fixed tip moment is not conservative in three dimensions (no potential whose
     # Hessian that would be), so the form is read only without one. With loads it needs
-    # the frame's tangents, which the Newton passes of the search do not carry (they carry
-    # the loads in F's axes instead): there the determinant alone decides, and the pass at
-    # the root (with the tip pose) reads the form.
-    if not loaded or T1.frame is not None:
+    # the frame's tangents, which the search's Newton passes leave out (`form=False`): there
+    # the determinant alone decides, and the pass at the root reads the form.
+    if form:
         form = boundary_form_pivot(field, y1, T1, jacobian)
         override = (margin > 0) & (form < -_FORM_TOLERANCE)
         if loaded and field.loads.tip_moment is not None:
@@ -375,8 +381,12 @@ def boundary_form(field: Field, y: State, T: State, jacobian):
     rows = [twist.T]
     weights = [field.GJ]
     if field.loaded:
-        body = jnp.einsum("ab,jac->jbc", y.frame, T.frame)  # hat(theta), (k, 3, 3)
-        rows = [(twist + body[:, 1, 0][:, None]).T, jnp.stack([body[:, 2, 1], body[:, 0, 2]])]
+        if T.turn is not None:
+            theta = T.turn  # (k, 3)
+        else:
+            body = jnp.einsum("ab,jac->jbc", y.frame, T.frame)  # hat(theta), (k, 3, 3)
+            theta = jnp.stack([body[:, 2, 1], body[:, 0, 2], body[:, 1, 0]], axis=1)
+        rows = [(twist + theta[:, 2][:, None]).T, theta[:, :2].T]
         weights.append(jnp.broadcast_to(bending_scale(field), (2,)))
     G = jnp.concatenate(rows)
     W = jnp.concatenate(weights)
@@ -435,6 +445,9 @@ def newton_step(field, rotation, x, secs, integrator, substeps, rtol, atol, acti
         substeps,
         tangents=True,
         energy=True,
+        # Without loads the boundary form costs nothing extra; with them it would need
+        # the frame's tangents on every step of the search (see `shoot`).
+        form=not field.loaded,
         active=active,
         differentiable=False,
     )

@@ -181,7 +181,7 @@ def _solve_core(
     )
     end, margin, ys = shot.end, shot.margin, shot.saved
     error = jax.lax.stop_gradient(
-        _error_estimate(field, rotation, x, secs, integrator, substeps, end.position)
+        _error_estimate(field, rotation, x, secs, integrator, substeps, end.position, shot.jacobian)
     )
     n = robot.num_tubes
     GJ = robot.torsional_stiffness
@@ -265,35 +265,39 @@ def outcome(field, x, end, found, actuation_ok, parameters_ok, rtol, atol) -> di
     )
 
 
-def _error_estimate(field, rotation, x, secs, integrator, substeps, tip):
+def _error_estimate(field, rotation, x, secs, integrator, substeps, tip, jacobian):
     r"""The tip's discretisation error, by step doubling at the root: the tip with twice the
-    steps, corrected to first order for the root moving with the discretisation
-    ($x_2 = x - J_2^{-1}c_2(x)$, $p_2 pprox p_2(x) + \partial_xp_2\,(x_2 - x)$), against
-    the tip with the default steps. For an order-$q$ method the error of the coarse tip is
+    steps at the root of the finer discretisation, against the tip with the default steps.
+    The finer root is one Newton step away, $x_2 = x - J^{-1}c_2(x)$, with the default
+    discretisation's Jacobian $J$ (it differs from the finer one's by the discretisation
+    error, so $x_2$ is the finer root to second order in that error): two finer passes
+    without tangents. For an order-$q$ method the error of the coarse tip is
     $|p - p_2|\,2^q/(2^q - 1)$; $q = 4$ (the embedded order) keeps the estimate on the
     safe side. NaN for integrators other than [`FixedSteps`][]."""
     if not isinstance(integrator, FixedSteps):
         return jnp.full((), jnp.nan, x.dtype)
-    field, rotation, x, secs, tip = jax.lax.stop_gradient((field, rotation, x, secs, tip))
+    field, rotation, x, secs, tip, jacobian = jax.lax.stop_gradient(
+        (field, rotation, x, secs, tip, jacobian)
+    )
     if integrator.steps is None:
         fine, fine_substeps = integrator, 2 * substeps
     else:
         fine, fine_substeps = FixedSteps(integrator.solver, steps=2 * integrator.steps), 1
-    shot = shoot(
-        field,
-        rotation,
-        x,
-        secs,
-        fine,
-        fine_substeps,
-        tangents=True,
-        kinematics=True,
-        kinematic_tangents=True,
-        differentiable=False,
-    )
-    r = conditions(field, shot.end)
-    step = jnp.linalg.solve(shot.jacobian, r)
-    tip_fine = shot.end.position - shot.tangents.position.T @ step
+
+    def fine_end(x, kinematics):
+        return shoot(
+            field,
+            rotation,
+            x,
+            secs,
+            fine,
+            fine_substeps,
+            kinematics=kinematics,
+            differentiable=False,
+        ).end
+
+    step = jnp.linalg.solve(jacobian, conditions(field, fine_end(x, False)))
+    tip_fine = fine_end(x - step, True).position
     return jnp.max(jnp.abs(tip - tip_fine)) * 16.0 / 15.0
 
 

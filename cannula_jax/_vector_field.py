@@ -87,6 +87,9 @@ class State(eqx.Module):
     - `force`, `gravity`, `tip_moment`: $F^\top f$ (N), $F^\top g$ (m/s^2), $F^\top l$
       (N m), the given loads in $F$'s axes (loaded problems; `None` for a load not given).
     - `frame`: $F$, `(3, 3)` (tip pose and backbones).
+    - `turn`: identically zero; its *tangent* is the frame's, as a rotation vector $\theta$
+      with $F^\top\delta F = \hat\theta$ (three numbers per tangent instead of nine; the
+      stability test's boundary form reads it).
     - `position`: $p$, m. `twist`: $\psi_i$, rad. `energy`: elastic energy so far, J.
       `work`: $\int n\cdot p'\,ds$ so far, J (loaded problems with energy).
     """
@@ -99,6 +102,7 @@ class State(eqx.Module):
     gravity: Float[Array, " 3"] | None = None
     tip_moment: Float[Array, " 3"] | None = None
     frame: Float[Array, "3 3"] | None = None
+    turn: Float[Array, " 3"] | None = None
     position: Float[Array, " 3"] | None = None
     twist: TubeVector | None = None
     energy: Scalar | None = None
@@ -205,6 +209,13 @@ class Field(eqx.Module):
                     jnp.stack([-My, Mx, zero]),
                 ]
             )
+        if y.turn is not None:
+            # (F theta^)' = (F hat(Omega))' gives theta' = delta Omega - Omega x theta. A zero
+            # primal whose derivative is Omega - stop_gradient(Omega) - Omega x turn has that
+            # tangent: the linearised field integrates theta, three numbers per tangent.
+            turn = y.turn
+            omega = jnp.stack([Mx, My, jnp.zeros_like(Mx)])
+            out["turn"] = omega - jax.lax.stop_gradient(omega) - jnp.cross(omega, turn)
         if y.position is not None:
             out["position"] = F[:, 2]
         if y.twist is not None:
