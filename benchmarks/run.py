@@ -168,6 +168,21 @@ def timed(f, *args, repeats=1):
     return float(np.median(times)), float(np.percentile(times, 10))
 
 
+def timed_side_by_side(functions, *args, repeats=1):
+    """Median and p10 wall time of each of `functions` on `args`, called in turn (one call
+    of each per round), so that a noisy machine slows them alike and their ratio holds."""
+    import jax
+    import numpy as np
+
+    times = [[] for _ in functions]
+    for _ in range(repeats):
+        for f, row in zip(functions, times):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(*args))
+            row.append(time.perf_counter() - t0)
+    return [(float(np.median(row)), float(np.percentile(row, 10))) for row in times]
+
+
 warnings.simplefilter("ignore", DeprecationWarning)
 
 if __name__ == "__main__":

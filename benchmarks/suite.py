@@ -10,7 +10,7 @@ import numpy as np
 
 import cannula_jax as cj
 from benchmarks import baselines
-from benchmarks.run import machine, peak_rss_mb, timed
+from benchmarks.run import machine, peak_rss_mb, timed, timed_side_by_side
 from cannula_jax._robot import actuation_violations
 
 
@@ -321,7 +321,7 @@ def case(robot, base_translation, spread, fixed_rotation, size, seed):
     out["ratio_batch_vs_scipy_shooting"] = best * out["scipy_shooting"]["median_ms"] / 1e3
     out["ratio_single_vs_scipy_shooting"] = out["scipy_shooting"]["median_ms"] / out["single_ms"]
     out["loaded"] = loaded_case(
-        robot, fixed_rotation, base_translation, rotations, translations, out, size
+        robot, fixed_rotation, base_translation, rotations, translations, out, size, compiled
     )
     return out
 
@@ -344,10 +344,13 @@ def with_density(robot, density):
     )
 
 
-def loaded_case(robot, fixed_rotation, base_translation, rotations, translations, unloaded, size):
+def loaded_case(
+    robot, fixed_rotation, base_translation, rotations, translations, unloaded, size, unloaded_solve
+):
     """The same robot under a tip force, and under its own weight (nitinol, 6450 kg/m^3),
-    beside the unloaded figures of `case`: single-solve latency, `solve_batch` throughput,
-    and SciPy shooting of the loaded equations (`baselines.shooting_loaded`)."""
+    beside the unloaded figures of `case`: single-solve latency (timed side by side with
+    the unloaded solve `unloaded_solve`, one call of each in turn), `solve_batch`
+    throughput, and SciPy shooting of the loaded equations (`baselines.shooting_loaded`)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", cj.NestingWarning)
         heavy = with_density(robot, 6450.0)
@@ -367,17 +370,23 @@ def loaded_case(robot, fixed_rotation, base_translation, rotations, translations
         compiled = single.lower(a0, b0).compile()
         compile_s = time.perf_counter() - t0
         sol = jax.block_until_ready(compiled(a0, b0))
-        median, p10 = timed(compiled, a0, b0, repeats=size["repeats"])
+        (median, p10), (median_unloaded, _) = timed_side_by_side(
+            [compiled, unloaded_solve], a0, b0, repeats=size["repeats"]
+        )
         count = min(max(size["batches"]), 10_000)
         a, b = rotations[:count], translations[:count]
         jax.block_until_ready(cj.solve_batch(r, a, b, **kwargs))
-        t0 = time.perf_counter()
-        batch = jax.block_until_ready(cj.solve_batch(r, a, b, **kwargs))
-        per_s = count / (time.perf_counter() - t0)
-        unloaded_per_s = next(
-            (row["per_s"] for row in unloaded["solve_batch"] if row["batch"] == count),
-            max(row["per_s"] for row in unloaded["solve_batch"]),
-        )
+        # Side by side with the unloaded batch, in turn, best of two each.
+        best = {}
+        for _ in range(2):
+            for key, which, extra in (("loaded", r, kwargs), ("unloaded", robot, {})):
+                t0 = time.perf_counter()
+                result = jax.block_until_ready(cj.solve_batch(which, a, b, **extra))
+                best[key] = min(best.get(key, np.inf), time.perf_counter() - t0)
+                if key == "loaded":
+                    batch = result
+        per_s = count / best["loaded"]
+        unloaded_per_s = count / best["unloaded"]
         densities = [6450.0] * robot.num_tubes if name == "weight" else None
         times, diffs = [], []
         for i in range(size["scipy"]):
@@ -401,8 +410,10 @@ def loaded_case(robot, fixed_rotation, base_translation, rotations, translations
             compile_solve_s=compile_s,
             single_ms=1e3 * median,
             single_p10_ms=1e3 * p10,
-            single_over_unloaded=median * 1e3 / unloaded["single_ms"],
+            unloaded_single_ms=1e3 * median_unloaded,
+            single_over_unloaded=median / median_unloaded,
             solve_batch=dict(batch=count, per_s=per_s, converged=float(np.mean(batch.converged))),
+            unloaded_batch_per_s=unloaded_per_s,
             batch_over_unloaded=per_s / unloaded_per_s,
             scipy_shooting_ms=scipy_ms,
             scipy_max_tip_diff_m=max(diffs, default=np.nan),
@@ -560,13 +571,15 @@ def table(res):
         rows += [
             (
                 f"loaded ({name}): single, compile",
-                f"{row['single_ms']:.3f} ms = {row['single_over_unloaded']:.2f}x unloaded, "
-                f"compile {row['compile_solve_s']:.1f} s",
+                f"{row['single_ms']:.3f} ms = {row['single_over_unloaded']:.2f}x unloaded "
+                f"({row['unloaded_single_ms']:.3f} ms side by side), compile "
+                f"{row['compile_solve_s']:.1f} s",
             ),
             (
                 f"loaded ({name}): solve_batch {row['solve_batch']['batch']}",
                 f"{row['solve_batch']['per_s']:.0f} /s = {row['batch_over_unloaded']:.2f}x "
-                f"unloaded, converged {row['solve_batch']['converged']:.3f}",
+                f"unloaded ({row['unloaded_batch_per_s']:.0f} /s side by side), converged "
+                f"{row['solve_batch']['converged']:.3f}",
             ),
             (
                 f"loaded ({name}): SciPy shooting",
