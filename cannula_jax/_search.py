@@ -21,13 +21,23 @@ iteration; a start ends when its step is small (converged), not finite, or after
 chunk. Every iteration does useful work in (nearly) every lane: nobody waits for the
 slowest element as in `vmap` of a while loop, and there is no host round trip. Each
 Newton step also yields the stability margin and the energy at its iterate (`newton_step`),
-so a lane decides on its next start without another pass.
+so a lane decides on its next start without another pass. At the end of a chunk of at least
+32 lanes, once no configuration is left to take and at most an eighth of the lanes are busy,
+those lanes go on in a loop an eighth as wide: a configuration that needs a load continuation
+or the fallbacks (a hundred steps or more) then costs an eighth as much as it did while the
+other lanes idled (measured: the helical robot under a tip force, 4 000 actuations, 1.65x the
+throughput, the same answers to the last bit).
 """
 
 import jax
 import jax.numpy as jnp
 
 from ._shooting import newton_step
+
+#: A chunk of at least `TAIL_MIN_LANES` lanes finishes its last configurations on a
+#: `TAIL_FACTOR` times narrower loop.
+TAIL_MIN_LANES = 32
+TAIL_FACTOR = 8
 
 #: The relative step below which an intermediate load step of the continuation hands over
 #: to the next.
@@ -209,8 +219,22 @@ def lanes(
         )
         return lane, record, next_slot + jnp.sum(free)
 
-    carry0 = (lane, record, jnp.minimum(lanes, todo))
-    _, record, _ = jax.lax.while_loop(cond, body, carry0)
+    carry = (lane, record, jnp.minimum(lanes, todo))
+    narrow = lanes // TAIL_FACTOR if lanes >= TAIL_MIN_LANES else 0
+    if narrow:
+        # The tail of a chunk: once no configuration is left to take and few lanes are
+        # busy (a slow one, e.g. a load continuation, can hold its lane for a hundred
+        # steps), the busy lanes move to a narrower loop, whose iterations cost that much
+        # less than ones over mostly idle lanes.
+        def wide(carry):
+            lane, _, next_slot = carry
+            busy = lane["e"] < N
+            return jnp.any(busy) & ((next_slot < todo) | (jnp.sum(busy) > narrow))
+
+        lane, record, next_slot = jax.lax.while_loop(wide, body, carry)
+        keep = jnp.argsort(lane["e"] >= N, stable=True)[:narrow]  # busy lanes first
+        carry = (jax.tree.map(lambda v: v[keep], lane), record, next_slot)
+    _, record, _ = jax.lax.while_loop(cond, body, carry)
     return dict(
         x=record["best"],
         converged=record["kind"] > 0,

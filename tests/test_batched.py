@@ -44,6 +44,20 @@ def test_solve_batch_flags_an_invalid_element(batch):
     assert bool(jnp.all(jnp.delete(out.converged, 5)))
 
 
+def test_the_narrow_tail_loop_changes_no_answer(test_robot, batch):
+    # 32 lanes finish their last configurations on a loop of 4 (`_search.TAIL_FACTOR`);
+    # each configuration's Newton iterates are its own, so every answer is the one of the
+    # 8-lane run of the fixture.
+    rotations, translations, out = batch
+    reps = 4
+    wide = cj.solve_batch(
+        test_robot, np.tile(rotations, (reps, 1)), np.tile(translations, (reps, 1)), lanes=32
+    )
+    for name in ("tip_position", "base_torque", "stability_margin", "num_steps", "converged"):
+        expected = np.concatenate([np.asarray(getattr(out, name), float)] * reps)
+        assert_close(name, np.asarray(getattr(wide, name), float), expected, atol=1e-12)
+
+
 @pytest.mark.slow  # duplicated by a faster test; run with -m slow
 def test_variational_jacobian_is_the_derivative_of_the_tip_conditions(test_robot):
     # The tangents integrated with the field's own linearisation must equal forward-mode
