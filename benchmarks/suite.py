@@ -200,10 +200,12 @@ def case(robot, base_translation, spread, fixed_rotation, size, seed):
     jac_compiled = jac.lower(a0, fixed_translation).compile()
     out["compile_jacobian_s"] = time.perf_counter() - t0
     jax.block_until_ready(jac_compiled(a0, fixed_translation))
-    out["jacobian_ms"], _ = (
-        1e3 * t for t in timed(jac_compiled, a0, fixed_translation, repeats=size["repeats"])
+    # Side by side with the solve (one call of each in turn): the ratio is the target.
+    (jac_median, _), (solve_median, _) = timed_side_by_side(
+        [jac_compiled, compiled], a0, fixed_translation, repeats=size["repeats"]
     )
-    out["jacobian_over_solve"] = out["jacobian_ms"] / out["single_ms"]
+    out["jacobian_ms"] = 1e3 * jac_median
+    out["jacobian_over_solve"] = jac_median / solve_median
 
     # --- batched ----------------------------------------------------------------------
     biggest = max(size["batches"])
