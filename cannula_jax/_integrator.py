@@ -49,11 +49,16 @@ class AbstractIntegrator(eqx.Module):
         save: bool,
         substeps,
         differentiable: bool,
-    ) -> tuple[PyTree, PyTree | None]:
+        observe: Callable | None = None,
+        acc: PyTree = None,
+        saved: Callable | None = None,
+    ) -> tuple[PyTree, PyTree | None, PyTree]:
         """Integrate `field(s, y)` from `s = lower` to `upper`.
 
-        Returns the state at `upper` and, if `save`, the states at `points_per_section`
-        equally spaced arc lengths after `lower` (the last one being `upper`).
+        Returns the state at `upper`, if `save` the part `saved(y)` of the states at
+        `points_per_section` equally spaced arc lengths after `lower` (the last one being
+        `upper`; the whole state if `saved` is None), and `observe(y, acc)` folded over
+        the states at those points (`acc` unchanged without `observe`).
         """
 
     @property
@@ -150,7 +155,19 @@ class FixedSteps(AbstractIntegrator):
         steps = jnp.clip(jnp.ceil(2.5 * total_bending_angle(robot)), _POINTS, _MAX_STEPS)
         return jnp.ceil(steps / _POINTS).astype(jnp.int32)
 
-    def integrate_section(self, field, y0, lower, upper, save, substeps, differentiable):
+    def integrate_section(
+        self,
+        field,
+        y0,
+        lower,
+        upper,
+        save,
+        substeps,
+        differentiable,
+        observe=None,
+        acc=None,
+        saved=None,
+    ):
         tableau = self.solver.tableau
         c = np.concatenate([[0.0], np.asarray(tableau.c)])
         b = np.asarray(tableau.b_sol)
@@ -164,6 +181,7 @@ class FixedSteps(AbstractIntegrator):
         points = self.points_per_section
         dtype = jnp.result_type(lower)
         h = 1.0 / (points * jnp.asarray(substeps, dtype))
+        keep = (lambda y: y) if saved is None else saved
 
         def step(t, y):
             ks = []
@@ -172,7 +190,8 @@ class FixedSteps(AbstractIntegrator):
                 ks.append(f(t + c[stage] * h, y_stage))
             return _axpy(y, h, ks, b[:num_stages])
 
-        def interval(y, j):
+        def interval(carry, j):
+            y, acc = carry
             start = j * (h * substeps)
             if isinstance(substeps, int):
                 # Known when tracing (a concrete robot): a loop of static length, which
@@ -190,9 +209,13 @@ class FixedSteps(AbstractIntegrator):
                 y, _ = jax.lax.scan(sub, y, jnp.arange(self.max_substeps, dtype=dtype))
             else:
                 y = jax.lax.fori_loop(0, substeps, lambda k, y: step(start + k * h, y), y)
-            return y, (y if save else None)
+            # Observed and saved inside the loop: nothing but what is asked for is stacked.
+            if observe is not None:
+                acc = observe(y, acc)
+            return (y, acc), (keep(y) if save else None)
 
-        return jax.lax.scan(interval, y0, jnp.arange(points, dtype=dtype))
+        (y1, acc), ys = jax.lax.scan(interval, (y0, acc), jnp.arange(points, dtype=dtype))
+        return y1, ys, acc
 
 
 class Adaptive(AbstractIntegrator):
@@ -222,13 +245,26 @@ class Adaptive(AbstractIntegrator):
     def points_per_section(self) -> int:
         return self.points
 
-    def integrate_section(self, field, y0, lower, upper, save, substeps, differentiable):
+    def integrate_section(
+        self,
+        field,
+        y0,
+        lower,
+        upper,
+        save,
+        substeps,
+        differentiable,
+        observe=None,
+        acc=None,
+        saved=None,
+    ):
         del substeps, differentiable
         f = _scaled(field, lower, upper)
         dtype = jnp.result_type(lower)
+        points = save or observe is not None
         saveat = diffrax.SaveAt(
-            t1=not save,
-            ts=jnp.linspace(0.0, 1.0, self.points + 1, dtype=dtype)[1:] if save else None,
+            t1=not points,
+            ts=jnp.linspace(0.0, 1.0, self.points + 1, dtype=dtype)[1:] if points else None,
         )
         solution = diffrax.diffeqsolve(
             diffrax.ODETerm(lambda t, y, args: f(t, y)),
@@ -245,7 +281,13 @@ class Adaptive(AbstractIntegrator):
         )
         ys = solution.ys
         y1 = jtu.tree_map(lambda v: v[-1], ys)
-        return y1, (ys if save else None)
+        if observe is not None:
+            acc = jax.lax.fori_loop(
+                0, self.points, lambda k, acc: observe(jtu.tree_map(lambda v: v[k], ys), acc), acc
+            )
+        if not save:
+            return y1, None, acc
+        return y1, (ys if saved is None else saved(ys)), acc
 
 
 def integrate(
@@ -256,6 +298,7 @@ def integrate(
     *,
     substeps=1,
     save: bool = False,
+    saved: Callable | None = None,
     observe: Callable | None = None,
     acc0: PyTree = None,
     active=None,
@@ -265,7 +308,8 @@ def integrate(
     axis) with `lax.scan`.
 
     - `save`: also return the states at every saved point, stacked as
-      `(sections * points_per_section, ...)`.
+      `(sections * points_per_section, ...)`; `saved(y)` picks the part of a state to keep
+      (a selection of leaves, applied to stacked states too; default: all of it).
     - `observe(y, acc)`: folded over the state at every saved point (e.g. the smallest
       focal determinant); returns the final `acc`.
     - `active`: `(sections,)` booleans, not batched, saying which sections to integrate
@@ -278,51 +322,59 @@ def integrate(
     """
     points = integrator.points_per_section
     fractions = np.arange(1, points + 1) / points
-    need_points = save or observe is not None
+    keep = (lambda y: y) if saved is None else saved
 
     def body(carry, item):
         y, acc = carry
         section, on = item
         f = lambda s, y: field(s, y, section)  # noqa: E731
 
-        def run(y):
-            y1, ys = integrator.integrate_section(
-                f, y, section.lower, section.upper, need_points, substeps, differentiable
+        def run(y, acc):
+            return integrator.integrate_section(
+                f,
+                y,
+                section.lower,
+                section.upper,
+                save,
+                substeps,
+                differentiable,
+                observe=observe,
+                acc=acc,
+                saved=saved,
             )
-            return y1, ys
 
-        def skip(y):
+        def skip(y, acc):
             # A zero-length section (cut points that coincide, e.g. tubes ending together)
-            # leaves the state unchanged; one field evaluation instead of the steps keeps
-            # the derivative with respect to the section's length, f(y), which every
-            # consistent Runge--Kutta scheme has at zero length.
+            # leaves the state unchanged. Where derivatives go through, one field
+            # evaluation instead of the steps keeps the derivative with respect to the
+            # section's length, f(y), which every consistent Runge--Kutta scheme has at
+            # zero length. Its points are all its start, already observed (the end of the
+            # section before, or s = 0, where `acc0` is the observation), so `observe`
+            # is not applied.
+            if not differentiable and not save:
+                return y, None, acc
             length = section.upper - section.lower
             dy = f(section.lower, y)
             y1 = jtu.tree_map(lambda v, d: v + length * d, y, dy)
-            if not need_points:
-                return y1, None
+            if not save:
+                return y1, None, acc
             ys = jtu.tree_map(
                 lambda v, d: (
                     v[None]
                     + (length * fractions.astype(v.dtype)).reshape((points,) + (1,) * v.ndim)
                     * d[None]
                 ),
-                y,
-                dy,
+                keep(y),
+                keep(dy),
             )
-            return y1, ys
+            return y1, ys, acc
 
         if on is None:
             on = section.upper > section.lower
         # Outside vmap (or with an unbatched `on`) this is a real branch; under vmap with a
         # batched `on` it becomes a select (both run).
-        y1, ys = jax.lax.cond(on, run, skip, y)
-        if observe is not None:
-            # A loop rather than `points` copies of `observe`: much less to compile.
-            acc = jax.lax.fori_loop(
-                0, points, lambda k, acc: observe(jtu.tree_map(lambda v: v[k], ys), acc), acc
-            )
-        return (y1, acc), (ys if save else None)
+        y1, ys, acc = jax.lax.cond(on, run, skip, y, acc)
+        return (y1, acc), ys
 
     (y1, acc), ys = jax.lax.scan(body, (y0, acc0), (sections, active))
     if save:
@@ -334,7 +386,10 @@ def static_substeps(integrator: AbstractIntegrator, robot) -> int | None:
     """`integrator.substeps(robot)` as a Python int when the robot's numbers are concrete
     (so the compiled loops have static lengths), else `None` (the rule is then evaluated on
     the traced robot inside the computation: the same number either way)."""
-    value = integrator.substeps(robot)
+    # Inside a user's `jit` the robot closed over is concrete, but jnp operations on it
+    # would be staged out: evaluate the rule eagerly where its inputs allow.
+    with jax.ensure_compile_time_eval():
+        value = integrator.substeps(robot)
     if isinstance(value, int):
         return value
     try:

@@ -10,6 +10,7 @@ import warnings
 from collections.abc import Sequence
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -130,7 +131,8 @@ def sections(robot: Robot, translation: TubeVector) -> Sections:
     # cut a section: dropping it saves a section of integration.
     cuts = [jnp.zeros((1,), dtype=tips.dtype), tips]
     for i, tube in enumerate(robot.tubes):
-        breakpoints = tube.precurvature.breakpoints().astype(tips.dtype)
+        with jax.ensure_compile_time_eval():  # concrete where the robot is (see below)
+            breakpoints = tube.precurvature.breakpoints().astype(tips.dtype)
         known = _concrete(breakpoints)
         if known is not None:
             breakpoints = breakpoints[np.flatnonzero(known > 0)]

@@ -39,6 +39,9 @@ from ._shooting import newton_step
 TAIL_MIN_LANES = 32
 TAIL_FACTOR = 8
 
+#: A Newton step (in units of the tolerance) below which convergence may be predicted.
+_PREDICT_BELOW = 1e4
+
 #: The relative step below which an intermediate load step of the continuation hands over
 #: to the next.
 LOAD_STEP_TOLERANCE = 1e-3
@@ -124,6 +127,7 @@ def lanes(
         e=e0,
         j=zero_i,
         t=zero_i,  # load step of a continued row
+        prev=jnp.full((lanes,), jnp.inf, dtype),  # the last step, in tolerances
         it=zero_i,
         x=jax.vmap(guess)(e0, zero_i),
         best=jnp.zeros((lanes, k), dtype),
@@ -153,7 +157,14 @@ def lanes(
         new, small, finite, margin, energy, delta = step(ec, lane["x"], load_scale(j, t))
         it = lane["it"] + 1
         count = lane["count"] + busy
-        converged = small & finite
+        # The step in units of the tolerance. Newton's error after a step is about the
+        # next step; while it contracts at least as fast as it did, the next one is at most
+        # e_k (e_k / e_{k-1}), so the new iterate is accepted once e_k^2 < e_{k-1}: one
+        # pass fewer per start where convergence is quadratic (steps of 1e-2, 6e-7, ...
+        # accept after the second), with the root as accurate as the tolerance asks.
+        size = jnp.max(jnp.abs(delta) / (atol + rtol * jnp.abs(new)), axis=1)
+        predicted = (size < _PREDICT_BELOW) & (size * size < lane["prev"])
+        converged = (small | predicted) & finite
         continued = is_continued(j)
         # A load step before the last only has to bring the next one within Newton's reach:
         # it goes on to the next from where it is once its step is small, not converged.
@@ -196,18 +207,19 @@ def lanes(
         # (past the last real primary start, the next one is the first fallback).
         free = done | ~busy
         slot = next_slot + jnp.cumsum(free) - 1
-        e = jnp.where(free, fetch(slot), e)
+        e_next = jnp.where(free, fetch(slot), e)
         following = jnp.where(j == last_primary, first_continued, j + 1)
         following = jnp.where((C > 0) & (j == last_continued), first_fallback, following)
         j = jnp.where(free, 0, jnp.where(job_end, following, j))
         t = jnp.where(free | job_end, 0, jnp.where(next_load, t + 1, t))
         restart = free | job_end
-        x = jnp.where(restart[:, None], jax.vmap(guess)(e, j), new)
+        x = jnp.where(restart[:, None], jax.vmap(guess)(e_next, j), new)
         reset = lambda value, fresh: jnp.where(free, fresh, value)  # noqa: E731
         lane = dict(
-            e=e,
+            e=e_next,
             j=j,
             t=t,
+            prev=jnp.where(restart | next_load, jnp.inf, size),
             it=jnp.where(restart | next_load, 0, it),
             x=x,
             best=best,

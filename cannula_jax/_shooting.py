@@ -327,6 +327,7 @@ def shoot(
         secs,
         substeps=substeps,
         save=save,
+        saved=lambda yT: yT[0],  # the backbone, not its tangents
         observe=observe,
         acc0=jnp.ones((), x.dtype),
         active=active,
@@ -349,7 +350,7 @@ def shoot(
         end=y1,
         jacobian=jacobian,
         margin=margin,
-        saved=None if ys is None else ys[0],
+        saved=ys,
         tangents=T1,
     )
 
