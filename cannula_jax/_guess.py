@@ -56,7 +56,18 @@ CURVED_SHARE = 0.5
 
 
 def coefficients(field, secs, integrator, substeps, active=None):
-    """$P$, $Q$ (`(n, n)`) of the rigid bending energy."""
+    r"""$P$, $Q$ (`(n, n)`) of the rigid bending energy.
+
+    Where every tube's precurvature is piecewise constant, each section has constant
+    $w_i$, $W$ and rates $r_i = \tau_i$ (0 for a tube not present), so $\Phi_i$ is
+    linear there and the integral is closed-form: on a section of length $L$ starting at
+    $\Phi$,
+    $$\int_0^L e^{\mathrm i(\Phi_i - \Phi_j + d_{ij}t)}\,dt
+    = L\,e^{\mathrm i(\Phi_i - \Phi_j + d_{ij}L/2)}\,\mathrm{sinc}(d_{ij}L/2),
+    \qquad d_{ij} = r_i - r_j.$$
+    Otherwise the integrands are integrated along the rigid shape."""
+    if all(t.precurvature.is_piecewise_constant for t in field.robot.tubes):
+        return _closed_form_coefficients(field, secs)
 
     def f(s, y, section):
         rigid, _ = y
@@ -84,6 +95,24 @@ def coefficients(field, secs, integrator, substeps, active=None):
         differentiable=False,
     )
     return P, Q
+
+
+def _closed_form_coefficients(field, secs):
+    length = secs.upper - secs.lower  # (sections,)
+    w = secs.present * field.EI[None, :] * secs.kappa  # (sections, n)
+    total = jnp.sum(secs.present * field.EI[None, :], axis=1)
+    total = jnp.where(total > 0, total, jnp.ones_like(total))
+    rate = secs.present * secs.tau
+    turn = rate * length[:, None]
+    start = jnp.cumsum(turn, axis=0) - turn  # Phi_i at each section's start
+    angle = start[:, :, None] - start[:, None, :] + 0.5 * (turn[:, :, None] - turn[:, None, :])
+    half = 0.5 * (rate[:, :, None] - rate[:, None, :]) * length[:, None, None]
+    # sinc(x) = sin(x)/x without the 0/0 (the second-order series below 1e-4).
+    small = jnp.abs(half) < 1e-4
+    safe = jnp.where(small, 1.0, half)
+    sinc = jnp.where(small, 1.0 - half**2 / 6.0, jnp.sin(safe) / safe)
+    scale = w[:, :, None] * w[:, None, :] / total[:, None, None] * length[:, None, None] * sinc
+    return jnp.sum(scale * jnp.cos(angle), axis=0), jnp.sum(scale * jnp.sin(angle), axis=0)
 
 
 def bending_terms(P, Q, phi):

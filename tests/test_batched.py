@@ -44,6 +44,29 @@ def test_solve_batch_flags_an_invalid_element(batch):
     assert bool(jnp.all(jnp.delete(out.converged, 5)))
 
 
+def test_roots_meet_the_newton_tolerance(test_robot, batch):
+    # A start may end on the step whose successor is predicted below the tolerance
+    # (`_search`): the root it returns must still be one that Newton's own test accepts.
+    # One Newton step from it (a warm `solve`) is then below 1e-10 (1/m) and is the only
+    # step taken.
+    rotations, translations, out = batch
+    for k in range(8):
+        if k == 5:
+            continue
+        x = out.base_twist_rate[k]
+        again = cj.solve(
+            test_robot,
+            jnp.asarray(rotations[k]),
+            jnp.asarray(translations[k]),
+            initial_guess=x,
+            branch="nearest",
+        )
+        assert int(again.num_steps) == 1
+        tolerance = 1e-10 * (1.0 + np.abs(np.asarray(x)))
+        assert np.all(np.abs(np.asarray(again.base_twist_rate - x)) <= tolerance)
+    assert float(np.nanmax(np.abs(np.asarray(out.residual)))) <= 1e-10
+
+
 def test_the_narrow_tail_loop_changes_no_answer(test_robot, batch):
     # 32 lanes finish their last configurations on a loop of 4 (`_search.TAIL_FACTOR`);
     # each configuration's Newton iterates are its own, so every answer is the one of the
