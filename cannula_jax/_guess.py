@@ -99,9 +99,9 @@ def coefficients(field, secs, integrator, substeps, active=None):
 
 def _closed_form_coefficients(field, secs):
     length = secs.upper - secs.lower  # (sections,)
-    w = secs.present * field.EI[None, :] * secs.kappa  # (sections, n)
-    total = jnp.sum(secs.present * field.EI[None, :], axis=1)
-    total = jnp.where(total > 0, total, jnp.ones_like(total))
+    w, total = jax.vmap(lambda sec: field.weights(sec.kappa, sec))(
+        secs
+    )  # (sections, n), (sections,)
     rate = secs.present * secs.tau
     turn = rate * length[:, None]
     start = jnp.cumsum(turn, axis=0) - turn  # Phi_i at each section's start

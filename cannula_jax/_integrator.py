@@ -261,10 +261,10 @@ class Adaptive(AbstractIntegrator):
         del substeps, differentiable
         f = _scaled(field, lower, upper)
         dtype = jnp.result_type(lower)
-        points = save or observe is not None
+        at_points = save or observe is not None
         saveat = diffrax.SaveAt(
-            t1=not points,
-            ts=jnp.linspace(0.0, 1.0, self.points + 1, dtype=dtype)[1:] if points else None,
+            t1=not at_points,
+            ts=jnp.linspace(0.0, 1.0, self.points + 1, dtype=dtype)[1:] if at_points else None,
         )
         solution = diffrax.diffeqsolve(
             diffrax.ODETerm(lambda t, y, args: f(t, y)),

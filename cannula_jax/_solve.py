@@ -279,13 +279,13 @@ def _error_estimate(field, rotation, x, secs, integrator, substeps, tip, jacobia
     field, rotation, x, secs, tip, jacobian = jax.lax.stop_gradient(
         (field, rotation, x, secs, tip, jacobian)
     )
-    if integrator.steps is None and not isinstance(substeps, int):
-        fine, fine_substeps = integrator, 2 * substeps
-    else:
+    if isinstance(substeps, int):
         # Twice the steps as twice the points of one step each (nothing is saved here):
         # a loop of substeps inside each interval would copy the whole state per step.
-        steps = integrator.points_per_section * (1 if integrator.steps else substeps)
-        fine, fine_substeps = FixedSteps(integrator.solver, steps=2 * steps), 1
+        steps = 2 * integrator.points_per_section * substeps
+        fine, fine_substeps = FixedSteps(integrator.solver, steps=steps), 1
+    else:
+        fine, fine_substeps = integrator, 2 * substeps
 
     def fine_end(x, kinematics):
         return shoot(
