@@ -16,8 +16,10 @@ laid out rather than how much there is (measured in `benchmarks/README.md`):
 **Same discrete problem.** The field, the sections, the step rule, the starts, the branch
 choice and the tolerances are those of [`solve`][], so a converged element has the same
 equilibrium to within the Newton tolerance. What differs is the last step: `solve` polishes
-the root with optimistix (for its derivatives) and saves the backbone; here the tip pose,
-energy and stability margin are read from one pass with tangents at the search's root.
+the root with optimistix (for its derivatives) and saves the backbone; here the tip pose
+and energy are read from one pass at the search's root, and (without loads) the stability
+margin from the search's last Newton step, which `solve` reads at the root itself: they
+agree to about 1e-6 relative.
 """
 
 import equinox as eqx
@@ -31,9 +33,16 @@ from ._integrator import AbstractIntegrator, FixedSteps, static_substeps
 from ._loads import Loads, make_loads
 from ._robot import Robot
 from ._search import lanes as run_lanes
-from ._shooting import shoot
 from ._solution import RESULTS
-from ._solve import LOAD_STEPS, PRIMARY_STARTS, check_branch, default_tolerance, outcome, prepare
+from ._solve import (
+    LOAD_STEPS,
+    PRIMARY_STARTS,
+    check_branch,
+    closing_pass,
+    default_tolerance,
+    outcome,
+    prepare,
+)
 from ._vector_field import Field, rotation_z
 
 
@@ -82,20 +91,25 @@ class BatchSolution(eqx.Module):
 
 def _evaluate(field, rotation, x, secs, integrator, substeps, found, ok, rtol, atol, active):
     """Tip pose, energy, residual and the stability margin at the root `x` (one pass)."""
-    shot = shoot(
+    # Without loads the search's last Newton step, one step before the root (accepted
+    # within 1e4 tolerances of it), has the margin: to about 1e-6 relative, far below what
+    # decides a sign, and the pass needs no tangents. With loads it has only the focal
+    # determinant, and the pass at the root reads the boundary form (see `_shooting.shoot`).
+    loaded = field.loaded
+    shot = closing_pass(
         field,
         rotation,
         x,
         secs,
         integrator,
         substeps,
-        tangents=True,
-        kinematics=True,
-        energy=True,
-        active=active,
+        tangents=loaded,
+        save=False,
         differentiable=False,
+        active=active,
     )
-    end, margin = shot.end, shot.margin
+    end = shot.end
+    margin = shot.margin if loaded else found["margin"]
     out = outcome(field, x, end, found["converged"], *ok, rtol, atol)
     converged = out["converged"]
     nan_unless = lambda v: jnp.where(converged, v, jnp.nan)  # noqa: E731

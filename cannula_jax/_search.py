@@ -21,7 +21,9 @@ iteration; a start ends when its step is small (converged), not finite, or after
 chunk. Every iteration does useful work in (nearly) every lane: nobody waits for the
 slowest element as in `vmap` of a while loop, and there is no host round trip. Each
 Newton step also yields the stability margin and the energy at its iterate (`newton_step`),
-so a lane decides on its next start without another pass. At the end of a chunk of at least
+so a lane decides on its next start without another pass, and the root it keeps
+comes with the margin of its last step (what `solve_batch` reports without loads: its
+closing pass then needs no tangents). At the end of a chunk of at least
 32 lanes, once no configuration is left to take and at most an eighth of the lanes are busy,
 those lanes go on in a loop an eighth as wide: a configuration that needs a load continuation
 or the fallbacks (a hundred steps or more) then costs an eighth as much as it did while the
@@ -83,7 +85,10 @@ def lanes(
     - `valid`: `(N,)` which configurations to solve at all.
 
     Returns per configuration: the unknowns chosen, whether any start converged, whether
-    the one chosen is stable, `multistable`, the start index and the Newton steps taken.
+    the one chosen is stable, `multistable`, the start index, the Newton steps taken, and
+    the stability margin of the chosen root's last Newton step (at the iterate one step
+    before it, which the acceptance rule puts within $10^4$ tolerances of the root; NaN
+    where nothing converged).
     """
     N, K, k = table.shape
     dtype = table.dtype
@@ -132,6 +137,7 @@ def lanes(
         x=jax.vmap(guess)(e0, zero_i),
         best=jnp.zeros((lanes, k), dtype),
         energy=jnp.full((lanes,), jnp.inf, dtype),
+        margin=jnp.full((lanes,), jnp.nan, dtype),
         kind=zero_i,  # 0 nothing converged yet, 1 converged but unstable, 2 stable
         start=zero_i,
         count=zero_i,
@@ -143,6 +149,7 @@ def lanes(
         start=jnp.zeros(N, int),
         count=jnp.zeros(N, int),
         multi=jnp.zeros(N, bool),
+        margin=jnp.full((N,), jnp.nan, dtype),
     )
 
     def cond(carry):
@@ -183,6 +190,7 @@ def lanes(
         keep = lower | first
         best = jnp.where(keep[:, None], new, lane["best"])
         best_energy = jnp.where(keep, energy, lane["energy"])
+        best_margin = jnp.where(keep, margin, lane["margin"])
         kind = jnp.where(lower, 2, jnp.where(first, 1, lane["kind"]))
         start = jnp.where(keep, j, lane["start"])
         c = primary[ec]
@@ -202,6 +210,7 @@ def lanes(
             start=record["start"].at[index].set(start, mode="drop"),
             count=record["count"].at[index].set(count, mode="drop"),
             multi=record["multi"].at[index].set(multi, mode="drop"),
+            margin=record["margin"].at[index].set(best_margin, mode="drop"),
         )
         # Free lanes take the next configurations; the others go on or take their next start
         # (past the last real primary start, the next one is the first fallback).
@@ -224,6 +233,7 @@ def lanes(
             x=x,
             best=best,
             energy=reset(best_energy, jnp.inf),
+            margin=reset(best_margin, jnp.nan),
             kind=reset(kind, 0),
             start=reset(start, 0),
             count=reset(count, 0),
@@ -254,4 +264,5 @@ def lanes(
         multistable=record["multi"],
         start=record["start"],
         count=record["count"],
+        margin=record["margin"],
     )

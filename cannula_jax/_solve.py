@@ -167,7 +167,9 @@ def _solve_core(
     robot, translation = field.robot, field.translation
     substeps = options.substeps_for(robot)
 
-    shot = shoot(
+    # With tangents: the margin at the root itself, and its derivatives (a design may
+    # optimise it); the search's margin is one Newton step away and has none.
+    shot = closing_pass(
         field,
         rotation,
         x,
@@ -175,9 +177,8 @@ def _solve_core(
         integrator,
         substeps,
         tangents=True,
-        kinematics=True,
-        energy=True,
         save=True,
+        differentiable=True,
     )
     end, margin, ys = shot.end, shot.margin, shot.saved
     error = jax.lax.stop_gradient(
@@ -229,6 +230,27 @@ def _solve_core(
         error_estimate=nan_unless(error),
     )
     return solution, found["start"]
+
+
+def closing_pass(
+    field, rotation, x, secs, integrator, substeps, *, tangents, save, differentiable, active=None
+):
+    """The pass at the root that gives the tip pose, the energy and (with `save`) the
+    backbone; with `tangents`, also the stability margin and the Jacobian at the root."""
+    return shoot(
+        field,
+        rotation,
+        x,
+        secs,
+        integrator,
+        substeps,
+        tangents=tangents,
+        kinematics=True,
+        energy=True,
+        save=save,
+        active=active,
+        differentiable=differentiable,
+    )
 
 
 def outcome(field, x, end, found, actuation_ok, parameters_ok, rtol, atol) -> dict:
