@@ -17,9 +17,8 @@ laid out rather than how much there is (measured in `benchmarks/README.md`):
 choice and the tolerances are those of [`solve`][], so a converged element has the same
 equilibrium to within the Newton tolerance. What differs is the last step: `solve` polishes
 the root with optimistix (for its derivatives) and saves the backbone; here the tip pose
-and energy are read from one pass at the search's root, and (without loads) the stability
-margin from the search's last Newton step, which `solve` reads at the root itself: they
-agree to about 1e-6 relative.
+and energy are read from one pass at the search's root, and (without loads, as in `solve`)
+the stability margin from the search's last Newton step.
 """
 
 import equinox as eqx
@@ -91,10 +90,7 @@ class BatchSolution(eqx.Module):
 
 def _evaluate(field, rotation, x, secs, integrator, substeps, found, ok, rtol, atol, active):
     """Tip pose, energy, residual and the stability margin at the root `x` (one pass)."""
-    # Without loads the search's last Newton step, one step before the root (accepted
-    # within 1e4 tolerances of it), has the margin: to about 1e-6 relative, far below what
-    # decides a sign, and the pass needs no tangents. With loads it has only the focal
-    # determinant, and the pass at the root reads the boundary form (see `_shooting.shoot`).
+    # Without loads the margin is the search's (see `closing_pass`).
     loaded = field.loaded
     shot = closing_pass(
         field,

@@ -22,8 +22,8 @@ chunk. Every iteration does useful work in (nearly) every lane: nobody waits for
 slowest element as in `vmap` of a while loop, and there is no host round trip. Each
 Newton step also yields the stability margin and the energy at its iterate (`newton_step`),
 so a lane decides on its next start without another pass, and the root it keeps
-comes with the margin of its last step (what `solve_batch` reports without loads: its
-closing pass then needs no tangents). At the end of a chunk of at least
+comes with the margin (and Jacobian) of its last step: without loads the closing pass of
+`solve` and `solve_batch` then needs no tangents. At the end of a chunk of at least
 32 lanes, once no configuration is left to take and at most an eighth of the lanes are busy,
 those lanes go on in a loop an eighth as wide: a configuration that needs a load continuation
 or the fallbacks (a hundred steps or more) then costs an eighth as much as it did while the
@@ -71,6 +71,7 @@ def lanes(
     lanes: int,
     active=None,
     distinct: float = 1e-6,
+    keep_jacobian: bool = False,
 ):
     """Run the branch choice for `N` configurations on `lanes` lanes.
 
@@ -88,7 +89,8 @@ def lanes(
     the one chosen is stable, `multistable`, the start index, the Newton steps taken, and
     the stability margin of the chosen root's last Newton step (at the iterate one step
     before it, which the acceptance rule puts within $10^4$ tolerances of the root; NaN
-    where nothing converged).
+    where nothing converged) and, with `keep_jacobian`, that step's `(k, k)` Jacobian of
+    the tip conditions (the identity where nothing converged).
     """
     N, K, k = table.shape
     dtype = table.dtype
@@ -151,6 +153,10 @@ def lanes(
         multi=jnp.zeros(N, bool),
         margin=jnp.full((N,), jnp.nan, dtype),
     )
+    eye = jnp.eye(k, dtype=dtype)
+    if keep_jacobian:
+        lane["jacobian"] = jnp.broadcast_to(eye, (lanes, k, k))
+        record["jacobian"] = jnp.broadcast_to(eye, (N, k, k))
 
     def cond(carry):
         return jnp.any(carry[0]["e"] < N)
@@ -161,7 +167,7 @@ def lanes(
         busy = e < N
         ec = jnp.minimum(e, N - 1)
         j, t = lane["j"], lane["t"]
-        new, small, finite, margin, energy, delta = step(ec, lane["x"], load_scale(j, t))
+        new, small, finite, margin, energy, delta, jac = step(ec, lane["x"], load_scale(j, t))
         it = lane["it"] + 1
         count = lane["count"] + busy
         # The step in units of the tolerance. Newton's error after a step is about the
@@ -191,6 +197,8 @@ def lanes(
         best = jnp.where(keep[:, None], new, lane["best"])
         best_energy = jnp.where(keep, energy, lane["energy"])
         best_margin = jnp.where(keep, margin, lane["margin"])
+        if keep_jacobian:
+            best_jacobian = jnp.where(keep[:, None, None], jac, lane["jacobian"])
         kind = jnp.where(lower, 2, jnp.where(first, 1, lane["kind"]))
         start = jnp.where(keep, j, lane["start"])
         c = primary[ec]
@@ -204,14 +212,19 @@ def lanes(
             done_fallback = (j >= first_fallback) & (stable | (j >= K + C - 1))
             done = job_end & (done_warm | done_block | done_fallback)
         index = jnp.where(done, e, N)
-        record = dict(
-            best=record["best"].at[index].set(best, mode="drop"),
-            kind=record["kind"].at[index].set(kind, mode="drop"),
-            start=record["start"].at[index].set(start, mode="drop"),
-            count=record["count"].at[index].set(count, mode="drop"),
-            multi=record["multi"].at[index].set(multi, mode="drop"),
-            margin=record["margin"].at[index].set(best_margin, mode="drop"),
+        kept = dict(
+            best=best,
+            kind=kind,
+            start=start,
+            count=count,
+            multi=multi,
+            margin=best_margin,
         )
+        if keep_jacobian:
+            kept["jacobian"] = best_jacobian
+        record = {
+            name: record[name].at[index].set(value, mode="drop") for name, value in kept.items()
+        }
         # Free lanes take the next configurations; the others go on or take their next start
         # (past the last real primary start, the next one is the first fallback).
         free = done | ~busy
@@ -239,6 +252,8 @@ def lanes(
             count=reset(count, 0),
             multi=reset(multi, False),
         )
+        if keep_jacobian:
+            lane["jacobian"] = jnp.where(free[:, None, None], eye, best_jacobian)
         return lane, record, next_slot + jnp.sum(free)
 
     carry = (lane, record, jnp.minimum(lanes, todo))
@@ -257,7 +272,9 @@ def lanes(
         keep = jnp.argsort(lane["e"] >= N, stable=True)[:narrow]  # busy lanes first
         carry = (jax.tree.map(lambda v: v[keep], lane), record, next_slot)
     _, record, _ = jax.lax.while_loop(cond, body, carry)
+    extra = dict(jacobian=record["jacobian"]) if keep_jacobian else {}
     return dict(
+        **extra,
         x=record["best"],
         converged=record["kind"] > 0,
         stable=record["kind"] == 2,

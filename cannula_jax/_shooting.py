@@ -433,9 +433,10 @@ def total_energy(field: Field, x, end: State):
 def newton_step(field, rotation, x, secs, integrator, substeps, rtol, atol, active=None):
     """One undamped Newton step from `x`, without derivatives through it.
 
-    Returns `(new, small, finite, margin, potential, delta)`: the next iterate, whether the
-    step was below the tolerance, whether everything stayed finite, the stability margin
-    and potential energy (elastic minus the work of the forces) at `x`, and the step.
+    Returns `(new, small, finite, margin, potential, delta, jacobian)`: the next iterate,
+    whether the step was below the tolerance, whether everything stayed finite, the
+    stability margin and potential energy (elastic minus the work of the forces) at `x`,
+    the step, and the tip conditions' Jacobian at `x`.
     """
     shot = shoot(
         field,
@@ -459,4 +460,4 @@ def newton_step(field, rotation, x, secs, integrator, substeps, rtol, atol, acti
     finite = jnp.all(jnp.isfinite(new))
     small = jnp.all(jnp.abs(delta) < atol + rtol * jnp.abs(new))
     elastic, work = total_energy(field, x, end)
-    return new, small, finite, margin, elastic - work, delta
+    return new, small, finite, margin, elastic - work, delta, jac

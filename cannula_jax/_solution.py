@@ -82,7 +82,9 @@ class Solution(eqx.Module):
       stable, 1 for a straight robot, 0 where equilibria fold; differentiable. Where that
       is positive but the boundary form at the root is not positive definite (an even
       number of focal points at once, see `_stability`), the form's smallest scaled pivot,
-      in $[-1, 0)$.
+      in $[-1, 0)$. Without loads it is read at the last Newton iterate, within $10^4$
+      Newton tolerances of the root (about $10^{-6}$ relative; its derivatives are those at
+      the root), so that the closing pass needs no tangents.
     - `multistable`: bool, whether the branch choice saw another stable equilibrium at this
       actuation (so the robot may rest on either; see `branch` in [`solve`][]).
     - `error_estimate`: the tip's discretisation error, m, estimated by step doubling at

@@ -120,6 +120,7 @@ def _search(inputs):
         atol=options.atol,
         max_steps=options.max_steps,
         lanes=1,
+        keep_jacobian=True,
     )
     found = jax.tree.map(lambda v: v[0], found)
     return found.pop("x"), found
@@ -167,8 +168,7 @@ def _solve_core(
     robot, translation = field.robot, field.translation
     substeps = options.substeps_for(robot)
 
-    # With tangents: the margin at the root itself, and its derivatives (a design may
-    # optimise it); the search's margin is one Newton step away and has none.
+    loaded = field.loaded
     shot = closing_pass(
         field,
         rotation,
@@ -176,13 +176,20 @@ def _solve_core(
         secs,
         integrator,
         substeps,
-        tangents=True,
+        tangents=loaded,
         save=True,
         differentiable=True,
     )
-    end, margin, ys = shot.end, shot.margin, shot.saved
+    end, ys = shot.end, shot.saved
+    if loaded:
+        margin, jacobian = shot.margin, shot.jacobian
+    else:
+        # The search's last Newton step has them (see `closing_pass`); the margin's
+        # derivatives are still those at the root.
+        jacobian = found["jacobian"]
+        margin = _margin_at_root(found["margin"], field, rotation, x, secs, integrator, substeps)
     error = jax.lax.stop_gradient(
-        _error_estimate(field, rotation, x, secs, integrator, substeps, end.position, shot.jacobian)
+        _error_estimate(field, rotation, x, secs, integrator, substeps, end.position, jacobian)
     )
     n = robot.num_tubes
     GJ = robot.torsional_stiffness
@@ -236,7 +243,13 @@ def closing_pass(
     field, rotation, x, secs, integrator, substeps, *, tangents, save, differentiable, active=None
 ):
     """The pass at the root that gives the tip pose, the energy and (with `save`) the
-    backbone; with `tangents`, also the stability margin and the Jacobian at the root."""
+    backbone; with `tangents`, also the stability margin and the Jacobian at the root.
+
+    Without loads neither needs tangents here: the search's last Newton step, one step
+    before the root (accepted within $10^4$ tolerances of it), has both, the margin to
+    about $10^{-6}$ relative, far below what decides a sign. With loads that step has only
+    the focal determinant, and this pass reads the boundary form (see `_shooting.shoot`).
+    """
     return shoot(
         field,
         rotation,
@@ -251,6 +264,30 @@ def closing_pass(
         active=active,
         differentiable=differentiable,
     )
+
+
+def _margin_at_root(value, field, rotation, x, secs, integrator, substeps):
+    """`value` (the search's margin, one Newton step from the root `x`), with the
+    derivatives of the margin at the root: a tangent pass is traced only where the
+    solution is differentiated (a design may optimise its stability margin)."""
+
+    @jax.custom_jvp
+    def margin(value, field, rotation, x, secs, substeps):
+        del field, rotation, x, secs, substeps
+        return value
+
+    @margin.defjvp
+    def margin_jvp(primals, tangents):
+        value, *args = primals
+        _, *directions = tangents
+
+        def at_root(field, rotation, x, secs, substeps):
+            return shoot(field, rotation, x, secs, integrator, substeps, tangents=True).margin
+
+        _, derivative = jax.jvp(at_root, tuple(args), tuple(directions))
+        return value, derivative
+
+    return margin(value, field, rotation, x, secs, substeps)
 
 
 def outcome(field, x, end, found, actuation_ok, parameters_ok, rtol, atol) -> dict:

@@ -370,7 +370,9 @@ def test_zero_load_is_the_unloaded_solution(robot, test_robot):
     free = cj.solve(test_robot, as_array(a), b)
     for name in ("position", "rotation", "twist", "base_torque", "energy"):
         assert_close(name, getattr(loaded, name), getattr(free, name), atol=1e-13)
-    assert_close("stability_margin", loaded.stability_margin, free.stability_margin, atol=1e-13)
+    # The unloaded solve reads its margin at its last Newton iterate, within 1e4 Newton
+    # tolerances of the root (see `_solve.closing_pass`); the loaded one at the root.
+    assert_close("stability_margin", loaded.stability_margin, free.stability_margin, 0, 1e-6)
     assert_close("moment", loaded.moment, free.moment, atol=1e-15)
     assert_close("base_force", loaded.base_force, ZERO, atol=0)
     assert_close("work", loaded.work, 0.0, atol=0)
