@@ -7,9 +7,9 @@ laid out rather than how much there is (measured in `benchmarks/README.md`):
    Here a chunk keeps a fixed number of *lanes* busy (the search of `_search`, the same one
    that [`solve`][] runs on a single lane): each lane holds one configuration and goes
    through its starts, and when it is done takes the next configuration of the chunk.
-2. **Array layout.** Every per-tube quantity of the field is its own scalar (`_vector_field`),
-   so under `vmap` over the lanes each is one contiguous `(lanes,)` array (structure of
-   arrays) that XLA vectorises across configurations.
+2. **Array layout.** Every per-tube quantity of the field is an `(n,)` array
+   (`_vector_field`), so under `vmap` over the lanes each is one `(lanes, n)` array that XLA
+   vectorises across configurations.
 3. **Sections of zero length** (tubes ending together, e.g. all three of the paper's
    robot) are skipped by a `lax.cond` on a flag of the whole chunk.
 
