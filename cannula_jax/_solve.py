@@ -271,9 +271,12 @@ def _margin_at_root(value, field, rotation, x, secs, integrator, substeps):
     derivatives of the margin at the root: a tangent pass is traced only where the
     solution is differentiated (a design may optimise its stability margin)."""
 
+    # A static step count stays a Python int (an argument would become a traced one).
+    static = substeps if isinstance(substeps, int) else None
+
     @jax.custom_jvp
-    def margin(value, field, rotation, x, secs, substeps):
-        del field, rotation, x, secs, substeps
+    def margin(value, field, rotation, x, secs, traced):
+        del field, rotation, x, secs, traced
         return value
 
     @margin.defjvp
@@ -281,13 +284,14 @@ def _margin_at_root(value, field, rotation, x, secs, integrator, substeps):
         value, *args = primals
         _, *directions = tangents
 
-        def at_root(field, rotation, x, secs, substeps):
-            return shoot(field, rotation, x, secs, integrator, substeps, tangents=True).margin
+        def at_root(field, rotation, x, secs, traced):
+            steps = traced if static is None else static
+            return shoot(field, rotation, x, secs, integrator, steps, tangents=True).margin
 
         _, derivative = jax.jvp(at_root, tuple(args), tuple(directions))
         return value, derivative
 
-    return margin(value, field, rotation, x, secs, substeps)
+    return margin(value, field, rotation, x, secs, substeps if static is None else None)
 
 
 def outcome(field, x, end, found, actuation_ok, parameters_ok, rtol, atol) -> dict:
