@@ -90,22 +90,18 @@ class BatchSolution(eqx.Module):
 
 def _evaluate(field, rotation, x, secs, integrator, substeps, found, ok, rtol, atol, active):
     """Tip pose, energy, residual and the stability margin at the root `x` (one pass)."""
-    # Without loads the margin is the search's (see `closing_pass`).
-    loaded = field.loaded
-    shot = closing_pass(
+    end, _, margin, _ = closing_pass(
         field,
         rotation,
         x,
         secs,
         integrator,
         substeps,
-        tangents=loaded,
+        found,
         save=False,
         differentiable=False,
         active=active,
     )
-    end = shot.end
-    margin = shot.margin if loaded else found["margin"]
     out = outcome(field, x, end, found["converged"], *ok, rtol, atol)
     converged = out["converged"]
     nan_unless = lambda v: jnp.where(converged, v, jnp.nan)  # noqa: E731

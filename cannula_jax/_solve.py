@@ -168,26 +168,17 @@ def _solve_core(
     robot, translation = field.robot, field.translation
     substeps = options.substeps_for(robot)
 
-    loaded = field.loaded
-    shot = closing_pass(
+    end, ys, margin, jacobian = closing_pass(
         field,
         rotation,
         x,
         secs,
         integrator,
         substeps,
-        tangents=loaded,
+        found,
         save=True,
         differentiable=True,
     )
-    end, ys = shot.end, shot.saved
-    if loaded:
-        margin, jacobian = shot.margin, shot.jacobian
-    else:
-        # The search's last Newton step has them (see `closing_pass`); the margin's
-        # derivatives are still those at the root.
-        jacobian = found["jacobian"]
-        margin = _margin_at_root(found["margin"], field, rotation, x, secs, integrator, substeps)
     error = jax.lax.stop_gradient(
         _error_estimate(field, rotation, x, secs, integrator, substeps, end.position, jacobian)
     )
@@ -240,30 +231,37 @@ def _solve_core(
 
 
 def closing_pass(
-    field, rotation, x, secs, integrator, substeps, *, tangents, save, differentiable, active=None
+    field, rotation, x, secs, integrator, substeps, found, *, save, differentiable, active=None
 ):
-    """The pass at the root that gives the tip pose, the energy and (with `save`) the
-    backbone; with `tangents`, also the stability margin and the Jacobian at the root.
+    """The pass at the root `x` of the search's result `found`: `(end, saved, margin,
+    jacobian)`, the state at the tip, (with `save`) the backbone, the stability margin and
+    the tip conditions' Jacobian (`None` unless the search kept it or there are loads).
 
-    Without loads neither needs tangents here: the search's last Newton step, one step
-    before the root (accepted within $10^4$ tolerances of it), has both, the margin to
-    about $10^{-6}$ relative, far below what decides a sign. With loads that step has only
+    Without loads the pass has no tangents: the search's last Newton step, one step before
+    the root (accepted within $10^4$ tolerances of it), has the margin and the Jacobian, the
+    margin to about $10^{-6}$ relative, far below what decides a sign; the margin's
+    derivatives are those at the root (`_margin_at_root`). With loads that step has only
     the focal determinant, and this pass reads the boundary form (see `_shooting.shoot`).
     """
-    return shoot(
+    loaded = field.loaded
+    shot = shoot(
         field,
         rotation,
         x,
         secs,
         integrator,
         substeps,
-        tangents=tangents,
+        tangents=loaded,
         kinematics=True,
         energy=True,
         save=save,
         active=active,
         differentiable=differentiable,
     )
+    if loaded:
+        return shot.end, shot.saved, shot.margin, shot.jacobian
+    margin = _margin_at_root(found["margin"], field, rotation, x, secs, integrator, substeps)
+    return shot.end, shot.saved, margin, found.get("jacobian")
 
 
 def _margin_at_root(value, field, rotation, x, secs, integrator, substeps):
