@@ -14,6 +14,13 @@ from benchmarks.run import machine, peak_rss_mb, timed, timed_side_by_side
 from cannula_jax._robot import actuation_violations
 
 
+def jit(fun):
+    """`jax.jit` with the library's compiler options (`cj.compiler_options`), as the
+    README tells a user who wraps library calls in a `jit` of their own."""
+    options = cj.compiler_options() if hasattr(cj, "compiler_options") else {}
+    return jax.jit(fun, compiler_options=options) if options else jax.jit(fun)
+
+
 def helical_robot() -> cj.Robot:
     """4 tubes, innermost a helix: OD/ID 0.70/0.55, 0.95/0.80, 1.30/1.10, 1.70/1.45 mm."""
     spec = [
@@ -178,7 +185,7 @@ def case(robot, base_translation, spread, fixed_rotation, size, seed):
     a0 = jnp.asarray(fixed_rotation)
 
     # --- single solve: compile and latency -------------------------------------------
-    single = jax.jit(lambda a, b: cj.solve(robot, a, b, throw=False))
+    single = jit(lambda a, b: cj.solve(robot, a, b, throw=False))
     t0 = time.perf_counter()
     compiled = single.lower(a0, fixed_translation).compile()
     out["compile_solve_s"] = time.perf_counter() - t0
@@ -186,15 +193,22 @@ def case(robot, base_translation, spread, fixed_rotation, size, seed):
     out["single_ms"], out["single_p10_ms"] = (
         1e3 * t for t in timed(compiled, a0, fixed_translation, repeats=size["repeats"])
     )
+    # `cj.solve` called from Python, the robot an argument (not a constant of the program):
+    # what a script pays per call, validation and dispatch included.
+    direct = lambda a, b: cj.solve(robot, a, b, throw=False)  # noqa: E731
+    jax.block_until_ready(direct(a0, fixed_translation))
+    out["direct_ms"], out["direct_p10_ms"] = (
+        1e3 * t for t in timed(direct, a0, fixed_translation, repeats=size["repeats"])
+    )
     sol = compiled(a0, fixed_translation)
     out["single_tip_mm"] = (1e3 * np.asarray(sol.tip_position)).tolist()
 
     # --- tip Jacobian ------------------------------------------------------------------
     if hasattr(cj, "tip_jacobian"):
-        jac = jax.jit(lambda a, b: cj.tip_jacobian(robot, a, b))
+        jac = jit(lambda a, b: cj.tip_jacobian(robot, a, b))
         out["jacobian_method"] = "cj.tip_jacobian (6 x 2n, implicit, forward mode)"
     else:
-        jac = jax.jit(jax.jacfwd(lambda a, b: cj.solve(robot, a, b).tip_position, (0, 1)))
+        jac = jit(jax.jacfwd(lambda a, b: cj.solve(robot, a, b).tip_position, (0, 1)))
         out["jacobian_method"] = "jax.jacfwd of solve(...).tip_position"
     t0 = time.perf_counter()
     jac_compiled = jac.lower(a0, fixed_translation).compile()
@@ -211,7 +225,7 @@ def case(robot, base_translation, spread, fixed_rotation, size, seed):
     biggest = max(size["batches"])
     rotations, translations = actuations(robot, base_translation, spread, biggest, seed)
     m = size["vmap_batch"]
-    vm = jax.jit(jax.vmap(lambda a, b: cj.solve(robot, a, b, throw=False)))
+    vm = jit(jax.vmap(lambda a, b: cj.solve(robot, a, b, throw=False)))
     t0 = time.perf_counter()
     vm_compiled = vm.lower(jnp.asarray(rotations[:m]), jnp.asarray(translations[:m])).compile()
     out["compile_vmap_s"] = time.perf_counter() - t0
@@ -273,7 +287,7 @@ def case(robot, base_translation, spread, fixed_rotation, size, seed):
 
     # --- accuracy against the tight reference (same branch: warm start from ours) --------
     r = size["reference"]
-    tight = jax.jit(
+    tight = jit(
         lambda a, b, g: cj.solve(
             robot, a, b, initial_guess=g, throw=False, integrator=cj.Adaptive(), branch="nearest"
         )
@@ -367,7 +381,7 @@ def loaded_case(
         ("tip_force", dict(tip_force=force), robot),
         ("weight", dict(gravity=gravity), heavy),
     ):
-        single = jax.jit(lambda a, b, r=r, kwargs=kwargs: cj.solve(r, a, b, throw=False, **kwargs))
+        single = jit(lambda a, b, r=r, kwargs=kwargs: cj.solve(r, a, b, throw=False, **kwargs))
         t0 = time.perf_counter()
         compiled = single.lower(a0, b0).compile()
         compile_s = time.perf_counter() - t0
@@ -449,7 +463,7 @@ def work_precision(robot, base_translation, spread, size, seed):
     count = size["wp_batch"]
     rotations, translations = actuations(robot, base_translation, spread, count, seed + 1)
     r = min(size["reference"], count)
-    tight = jax.jit(
+    tight = jit(
         lambda a, b, g: cj.solve(
             robot, a, b, initial_guess=g, throw=False, integrator=cj.Adaptive(), branch="nearest"
         )
@@ -514,6 +528,10 @@ def table(res):
             f"{res['compile_vmap_s']:.1f} s",
         ),
         ("single solve, median (p10)", f"{res['single_ms']:.3f} ({res['single_p10_ms']:.3f}) ms"),
+        (
+            "cj.solve from Python, median (p10)",
+            f"{res['direct_ms']:.3f} ({res['direct_p10_ms']:.3f}) ms",
+        ),
         (
             "tip Jacobian / solve",
             f"{res['jacobian_ms']:.3f} ms = {res['jacobian_over_solve']:.2f}x",

@@ -14,6 +14,7 @@ from ._calibrate import (
     IdentifiabilityWarning as IdentifiabilityWarning,
     calibrate as calibrate,
 )
+from ._compile import compiler_options as compiler_options
 from ._equilibria import (
     Equilibria as Equilibria,
     SnapCheck as SnapCheck,

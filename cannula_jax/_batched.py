@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._compile import jit
 from ._custom_types import Array, ArrayLike, Bool, Float, Int
 from ._guess import start_table
 from ._integrator import AbstractIntegrator, FixedSteps, static_substeps
@@ -200,7 +201,7 @@ def _chunk(robot, rotations, translations, loads, guesses, real, integrator, opt
     return jax.vmap(evaluate)(jnp.arange(N), found["x"], found)
 
 
-@eqx.filter_jit
+@jit
 def _solve_chunk(robot, rotations, translations, loads, guesses, real, integrator, options, mesh):
     run = lambda a, b, l, g, r: _chunk(robot, a, b, l, g, r, integrator, options)  # noqa: E731
     if mesh is None:

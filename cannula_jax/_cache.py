@@ -194,6 +194,8 @@ def call_exported(fn, args, *, name: str, static, root):
             exported = jax.export.export(jax.jit(fn))(*args)
             with contextlib.suppress(Exception):  # (a read-only cache still computes)
                 _write_atomically(path, bytes(exported.serialize()))
-        return jax.jit(exported.call)(*args)
+        from ._compile import compiler_options
+
+        return jax.jit(exported.call, compiler_options=compiler_options())(*args)
     except Exception:
         return None

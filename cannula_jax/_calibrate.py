@@ -58,6 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from ._compile import jit
 from ._custom_types import Array, ArrayLike, Float
 from ._integrator import FixedSteps, static_substeps
 from ._parameters import Model, ParameterMap, build_model, parse_fit
@@ -104,7 +105,7 @@ def _solve_one(model: Model, a, b, guess, kwargs, branch: str = "stable") -> Sol
     )
 
 
-@eqx.filter_jit
+@jit
 def _solve_chunk(model: Model, rotations, translations, carry, options):
     """Solve a chunk of measurements: along a path from `carry` (a Solution), or each on
     its own from the default start when `carry` is None."""
@@ -312,7 +313,7 @@ def _print_iteration(verbose, k, rms_mm, accepted):
 _MAX_REJECTIONS = 10
 
 
-@eqx.filter_jit
+@jit
 def _fit(problem: _Problem, warm, solver, max_iterations, verbose):
     """Levenberg--Marquardt in `x` (z = origin + step x, from x = 0), each evaluation
     warm-started from the equilibria of the last accepted iterate. One `lax.while_loop`
@@ -380,7 +381,7 @@ def _observe(problem: _Problem, z, solutions):
     return _observe_jit(*_canonical((problem, z, solutions)))
 
 
-@eqx.filter_jit
+@jit
 def _observe_jit(problem: _Problem, z, solutions):
     model = problem.model(z)
     predicted, frames = problem.observe(model, solutions)

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
 
+from ._compile import jit
 from ._custom_types import Array, ArrayLike, Bool, Float, Int
 from ._guess import actuator_angles, coefficients, rigid_guess, start_table
 from ._integrator import AbstractIntegrator, FixedSteps, static_substeps
@@ -43,7 +44,7 @@ def _starts_per_tube(num_tubes: int, given: int | None) -> int:
     return int({1: 1, 2: 12, 3: 8}.get(num_tubes, 4) if given is None else given)
 
 
-@eqx.filter_jit
+@jit
 def _starts(robot, rotations, translations, loads, shifts, scales, integrator):
     """`(m, starts, unknowns)` guesses for `m` actuations."""
 
@@ -358,7 +359,7 @@ def equilibria(
     return jtu.tree_map(lambda x: x[: len(index)], sols)
 
 
-@eqx.filter_jit
+@jit
 def _solve_from_each(robot, rotation, translation, loads, guesses, *options):
     *options, substeps = options
     return jax.vmap(

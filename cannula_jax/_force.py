@@ -66,6 +66,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._compile import jit
 from ._custom_types import Array, ArrayLike, BoolScalar, Float, IntScalar, Scalar
 from ._ik import _rotation_vector
 from ._integrator import AbstractIntegrator, FixedSteps
@@ -216,7 +217,7 @@ class _Raw(eqx.Module):
     num_iterations: IntScalar
 
 
-@eqx.filter_jit
+@jit
 def _estimate(
     robot,
     rotation,

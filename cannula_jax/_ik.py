@@ -45,6 +45,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from ._compile import jit
 from ._custom_types import Array, ArrayLike, BoolScalar, Float, IntScalar, Scalar
 from ._integrator import AbstractIntegrator, FixedSteps, static_substeps
 from ._jacobian import jacobian_and_solution
@@ -189,7 +190,7 @@ class _Carry(eqx.Module):
     stalled: BoolScalar
 
 
-@eqx.filter_jit
+@jit
 def _inverse_kinematics(
     robot,
     target_position,
@@ -362,7 +363,7 @@ def _inverse_kinematics(
     )
 
 
-@eqx.filter_jit
+@jit
 def _seed_table(robot, rotation, translation, options, loads):
     def one(a, b):
         return _solve(robot, a, b, loads, None, *options)

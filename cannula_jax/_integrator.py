@@ -382,17 +382,38 @@ def integrate(
     return y1, ys, acc
 
 
+#: `static_substeps` of the robots seen lately, by the robot's numbers (evaluating the rule
+#: eagerly costs about a millisecond of JAX dispatch, more than a warm solve).
+_MEMO: dict = {}
+_MEMO_SIZE = 64
+
+
 def static_substeps(integrator: AbstractIntegrator, robot) -> int | None:
     """`integrator.substeps(robot)` as a Python int when the robot's numbers are concrete
     (so the compiled loops have static lengths), else `None` (the rule is then evaluated on
     the traced robot inside the computation: the same number either way)."""
+    leaves, structure = jtu.tree_flatten(robot)
+    key = None
+    if not any(isinstance(v, jax.core.Tracer) for v in leaves):
+        arrays = [np.asarray(v) for v in leaves]
+        key = (integrator, structure, tuple((a.dtype.str, a.shape, a.tobytes()) for a in arrays))
+        try:
+            return _MEMO[key]
+        except (KeyError, TypeError):  # TypeError: an unhashable integrator
+            pass
     # Inside a user's `jit` the robot closed over is concrete, but jnp operations on it
     # would be staged out: evaluate the rule eagerly where its inputs allow.
     with jax.ensure_compile_time_eval():
         value = integrator.substeps(robot)
-    if isinstance(value, int):
-        return value
     try:
-        return int(value)
+        value = value if isinstance(value, int) else int(value)
     except (TypeError, jax.errors.ConcretizationTypeError, jax.errors.TracerIntegerConversionError):
         return None
+    if key is not None:
+        try:
+            if len(_MEMO) >= _MEMO_SIZE:
+                _MEMO.pop(next(iter(_MEMO)))
+            _MEMO[key] = value
+        except TypeError:
+            pass
+    return value

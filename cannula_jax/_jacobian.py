@@ -27,11 +27,11 @@ $\dot R R^\top$ being skew only up to rounding).
   moment, which has no potential, so the matrix as a whole need not be.
 """
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._compile import jit
 from ._custom_types import Array, ArrayLike, Float
 from ._integrator import AbstractIntegrator, FixedSteps
 from ._loads import Loads, make_loads
@@ -79,7 +79,7 @@ def _unknowns(sol: Solution, robot, loaded):
     return jnp.concatenate([zeta, sol.base_moment[:2] / scale])
 
 
-@eqx.filter_jit
+@jit
 def jacobian_and_solution(
     robot, rotation, translation, guess, options: dict, loads: Loads | None = None
 ) -> tuple[Float[Array, "6 actuations"], Solution]:
@@ -187,7 +187,7 @@ def tip_jacobian(
     return (J, solution) if return_solution else J
 
 
-@eqx.filter_jit
+@jit
 def _compliance(robot, rotation, translation, loads, guess, options):
     dtype = jnp.result_type(float)
     rotation = jnp.asarray(rotation, dtype)

@@ -87,6 +87,16 @@ class Robot(eqx.Module):
         return ok
 
 
+def concrete_lengths(robot: Robot) -> np.ndarray | None:
+    """The tube lengths as NumPy if they are concrete, else None. A function, not a method:
+    on the per-call path of `solve`, an eqx Module's bound method costs tens of
+    microseconds to build, and an eager `jnp.stack` more than that."""
+    try:
+        return np.array([np.asarray(t.length) for t in robot.tubes], dtype=float)
+    except Exception:  # jax.errors.TracerArrayConversionError and friends
+        return None
+
+
 #: Tube tips (and other cuts) closer than this fraction of the longest tube are flush: the
 #: same cut of the backbone. Lengths computed from measurements or sums of parts rarely come
 #: out equal to the last bit (0.0499999... against 0.0500000...2 m).
@@ -169,7 +179,7 @@ def actuation_violations(robot: Robot, rotation, translation) -> list[str]:
     n = robot.num_tubes
     alpha = np.asarray(rotation, dtype=float)
     beta = np.asarray(translation, dtype=float)
-    lengths = np.asarray(robot.lengths, dtype=float)
+    lengths = concrete_lengths(robot)
     tol = FLUSH_TOLERANCE * float(np.max(lengths))
     messages = []
     for name, value in (("rotation", alpha), ("translation", beta)):

@@ -8,12 +8,19 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from ._compile import jit
 from ._custom_types import ArrayLike, IntScalar
 from ._guess import start_table
 from ._integrator import AbstractIntegrator, FixedSteps, static_substeps
 from ._loads import Loads, internal_force, make_loads
 from ._precurvature import _concrete
-from ._robot import Robot, actuation_is_valid, actuation_violations, tip_arc_lengths
+from ._robot import (
+    Robot,
+    actuation_is_valid,
+    actuation_violations,
+    concrete_lengths,
+    tip_arc_lengths,
+)
 from ._search import lanes
 from ._shooting import (
     base_twist,
@@ -365,9 +372,17 @@ def _error_estimate(field, rotation, x, secs, integrator, substeps, tip, jacobia
     return jnp.max(jnp.abs(tip - tip_fine)) * 16.0 / 15.0
 
 
-@eqx.filter_jit
+@jit
 def _solve(*args) -> Solution:
     return _solve_core(*args)[0]
+
+
+def _as_array(value, dtype):
+    """`jnp.asarray(value, dtype)`, skipped where `value` already is one (an eager
+    conversion is a JAX dispatch, microseconds on the per-call path)."""
+    if isinstance(value, jax.Array) and value.dtype == dtype:
+        return value
+    return jnp.asarray(value, dtype)
 
 
 def check_actuation(caller: str, robot, rotation, translation):
@@ -383,7 +398,7 @@ def check_actuation(caller: str, robot, rotation, translation):
                 f"{caller}: `{name}` must have shape ({n},), one entry per tube (innermost "
                 f"first); got shape {jnp.shape(value)}."
             )
-    concrete = [_concrete(rotation), _concrete(translation), _concrete(robot.lengths)]
+    concrete = [_concrete(rotation), _concrete(translation), concrete_lengths(robot)]
     if all(c is not None for c in concrete):
         problems = actuation_violations(robot, concrete[0], concrete[1])
         if problems:
@@ -470,7 +485,7 @@ def solve(
     rotation, translation = check_actuation("solve", robot, rotation, translation)
     dtype = jnp.result_type(float)
     # Arrays, never lists (which a jit would treat as static and compile per value).
-    rotation, translation = jnp.asarray(rotation, dtype), jnp.asarray(translation, dtype)
+    rotation, translation = _as_array(rotation, dtype), _as_array(translation, dtype)
     loads = make_loads("solve", robot, tip_force, tip_moment, gravity, dtype)
     check_guess("solve", robot, initial_guess, loads is not None)
     check_branch("solve", branch)

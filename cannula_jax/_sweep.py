@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._compile import jit
 from ._custom_types import Array, Bool, Float, Int
 from ._integrator import AbstractIntegrator, FixedSteps, static_substeps
 from ._loads import Loads, make_loads
@@ -65,7 +66,7 @@ class Sweep(eqx.Module):
         return self.snap_indices - 1
 
 
-@eqx.filter_jit
+@jit
 def _sweep(
     robot, rotations, translations, loads, integrator, rtol, atol, max_steps, jump, substeps
 ):

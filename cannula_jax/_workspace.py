@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
 
+from ._compile import jit
 from ._custom_types import Array, ArrayLike, Bool, Float, Int
 from ._integrator import AbstractIntegrator, FixedSteps
 from ._robot import Robot
@@ -94,7 +95,7 @@ def _tip_quantities(sol) -> dict:
     )
 
 
-@eqx.filter_jit
+@jit
 def _solve_chunk(robot, rotation, translation, options: dict) -> dict:
     # Only the tip quantities leave the compiled function, so the saved backbones of a
     # chunk are never materialised as outputs.

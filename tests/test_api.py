@@ -48,6 +48,32 @@ def test_invalid_actuation_inside_jit_is_flagged(test_robot):
     assert sol.result == cj.RESULTS.invalid_actuation
 
 
+def test_compiler_options_are_accepted_and_every_compile_path_gives_one_answer(test_robot):
+    options = cj.compiler_options()
+    assert isinstance(options, dict)
+    if options:  # this jaxlib has them: jax.jit takes them as they are
+        assert float(jax.jit(lambda x: 2 * x, compiler_options=options)(1.5)) == 3.0
+    a = jnp.array([0.3, -1.0, 2.0])
+    b = jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION)
+    direct = cj.solve(test_robot, a, b).tip_position  # the library's own jit, with options
+    # Under a caller's jit the program is the caller's: with traced arguments, and as a
+    # closure with none (JAX takes compiler options on a top-level jit only).
+    traced = jax.jit(lambda a: cj.solve(test_robot, a, b, throw=False).tip_position)(a)
+    closure = jax.jit(lambda: cj.solve(test_robot, a, b, throw=False).tip_position)()
+    assert_close("traced", traced, direct, atol=1e-12)
+    assert_close("closure", closure, direct, atol=1e-12)
+
+
+def test_the_step_rule_memo_tells_robots_apart():
+    from cannula_jax._integrator import static_substeps
+
+    rule = cj.FixedSteps()
+    for curvature in (5.0, 60.0, 5.0, 120.0):  # again after another: the memo's entry
+        robot = cj.Robot([tube(length=0.2, precurvature=cj.Arc(curvature))])
+        expected = int(np.ceil(np.clip(np.ceil(2.5 * curvature * 0.2), 6, 66) / 6))
+        assert static_substeps(rule, robot) == expected
+
+
 @pytest.mark.slow  # duplicated by a faster test; run with -m slow
 def test_vmap_over_robots_of_the_same_structure():
     make = lambda k: cj.Robot(
