@@ -73,3 +73,29 @@ def jit(fun):
             return plain(*args, **kwargs)
 
     return wrapper
+
+
+def computed_once(x):
+    """`x`, stored once where it is computed.
+
+    XLA's CPU fusion puts an elementwise producer into every consumer fusion and, inside
+    a fusion, recomputes it at every index that is read: a value read at its neighbours
+    (a grid's local minima) or by several reductions (repeated argmin) is recomputed each
+    time, transcendental functions and all. `optimization_barrier` does not stop this on
+    CPU (the barrier is expanded away before fusion), but a loop boundary does: `x` leaves
+    through a one-trip `while_loop`, whose trip count XLA cannot fold (it starts from a
+    runtime value: one trip, or none where `x` starts with NaN, which then gives NaN).
+    Under `vmap` it is one loop for the whole batch. Measured on the lumped model's grid
+    search (2 000 actuations vmapped, one core): 62 -> 40 us per actuation (paper robot),
+    233 -> 115 us (four tubes).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    start = jnp.isnan(jnp.ravel(x)[0]).astype(jnp.int32)
+
+    def body(carry):
+        trips, _ = carry
+        return trips + 1, x
+
+    return jax.lax.while_loop(lambda c: c[0] < 1, body, (start, jnp.full_like(x, jnp.nan)))[1]

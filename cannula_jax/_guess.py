@@ -46,6 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._compile import computed_once
 from ._integrator import integrate
 from ._loads import combined_force
 from ._shooting import base_twist, eliminate, smallest_pivot
@@ -161,6 +162,22 @@ def grid_size(num_tubes: int) -> int:
     return {1: 1, 2: 32, 3: 12, 4: 8}.get(num_tubes, 5)
 
 
+def smallest(values, count: int):
+    """The indices of the `count` smallest of the 1-D `values`, in the order of a stable
+    `jnp.argsort(values)[:count]` (NaN taken as $+\\infty$). By `count` passes of argmin:
+    XLA's CPU sort calls a comparator per comparison, which made `argsort` on the grid's
+    144 points a third of a batched paper-robot solve."""
+    big = jnp.finfo(values.dtype).max
+    # Below +inf, so that an index already taken (set to +inf) is never taken again.
+    key = jnp.where(jnp.isnan(values) | (values > big), big, values)
+    picked = []
+    for _ in range(count):
+        index = jnp.argmin(key)
+        picked.append(index)
+        key = key.at[index].set(jnp.inf)
+    return jnp.stack(picked)
+
+
 def lumped_minima(field, rotation, P, Q, count: int, iterations: int = 12):
     """Up to `count` distinct local minima of $E_L$, lowest first.
 
@@ -192,6 +209,10 @@ def lumped_minima(field, rotation, P, Q, count: int, iterations: int = 12):
 
     def newton(d, _):
         g, H, _ = local(d)
+        # Stored once: the elimination and the pivots read each entry many times.
+        entries = jnp.broadcast_arrays(*g, *[entry for row in H for entry in row])
+        flat = computed_once(jnp.stack(entries))
+        g, H = [flat[i] for i in R], [[flat[n + i * n + k] for k in R] for i in R]
         step, _ = eliminate(H, g)
         ok = positive_definite(H)
         for value in step:
@@ -206,7 +227,8 @@ def lumped_minima(field, rotation, P, Q, count: int, iterations: int = 12):
     per = grid_size(n)
     relative = jnp.asarray(relative_grid(n, per), dtype)
     grid = relative - (relative @ spring / jnp.sum(spring))[:, None]
-    _, _, on_grid = local([grid[:, i] for i in R])
+    # Stored once: the neighbour tests and the picks below read every point several times.
+    on_grid = computed_once(local([grid[:, i] for i in R])[2])
     if n > 1:
         table = on_grid.reshape((per,) * (n - 1))
         lowest = jnp.ones(table.shape, bool)
@@ -217,7 +239,7 @@ def lumped_minima(field, rotation, P, Q, count: int, iterations: int = 12):
     else:
         lowest = jnp.ones(1, bool)
     # Twice as many as wanted: two grid minima may lead to one minimum.
-    pick = jnp.argsort(jnp.where(lowest, on_grid, jnp.inf))[: min(2 * count, grid.shape[0])]
+    pick = smallest(jnp.where(lowest, on_grid, jnp.inf), min(2 * count, grid.shape[0]))
     starts = grid[pick]
     d, _ = jax.lax.scan(newton, [starts[:, i] for i in R], None, length=iterations)
     g, H, energies = local(d)
@@ -228,7 +250,7 @@ def lumped_minima(field, rotation, P, Q, count: int, iterations: int = 12):
         & (jnp.max(jnp.abs(jnp.stack(g)), axis=0) < 1e-6 * scale)
     )
     ends = jnp.stack(d, axis=1)  # (starts, n)
-    order = jnp.argsort(jnp.where(minimum, energies, jnp.inf))
+    order = smallest(jnp.where(minimum, energies, jnp.inf), ends.shape[0])
     ends, minimum = ends[order], minimum[order]
     # A minimum is new unless an earlier (lower) one lies within 0.05 rad of it.
     distance = jnp.max(jnp.abs(ends[:, None, :] - ends[None, :, :]), axis=-1)
