@@ -338,7 +338,7 @@ def _error_estimate(field, rotation, x, secs, integrator, substeps, tip, jacobia
     steps at the root of the finer discretisation, against the tip with the default steps.
     The finer root is one Newton step away, $x_2 = x - J^{-1}c_2(x)$, with the default
     discretisation's Jacobian $J$ (it differs from the finer one's by the discretisation
-    error, so $x_2$ is the finer root to second order in that error): two finer passes
+    error, so $x_2$ is the finer root to second order in that error): two finer passes (one loop)
     without tangents. For an order-$q$ method the error of the coarse tip is
     $|p - p_2|\,2^q/(2^q - 1)$; $q = 4$ (the embedded order) keeps the estimate on the
     safe side. NaN for integrators other than [`FixedSteps`][]."""
@@ -355,20 +355,18 @@ def _error_estimate(field, rotation, x, secs, integrator, substeps, tip, jacobia
     else:
         fine, fine_substeps = integrator, 2 * substeps
 
-    def fine_end(x, kinematics):
-        return shoot(
-            field,
-            rotation,
-            x,
-            secs,
-            fine,
-            fine_substeps,
-            kinematics=kinematics,
-            differentiable=False,
+    def fine_pass(i, carry):
+        # Pass 0 at x gives the Newton step to the finer root; pass 1 there gives its tip.
+        # One loop of two passes, not two passes: the compiled program has one copy of
+        # the finer integration (pass 0 integrates the kinematics it does not need).
+        at, _ = carry
+        end = shoot(
+            field, rotation, at, secs, fine, fine_substeps, kinematics=True, differentiable=False
         ).end
+        step = jnp.linalg.solve(jacobian, conditions(field, end))
+        return jnp.where(i == 0, x - step, at), end.position
 
-    step = jnp.linalg.solve(jacobian, conditions(field, fine_end(x, False)))
-    tip_fine = fine_end(x - step, True).position
+    _, tip_fine = jax.lax.fori_loop(0, 2, fine_pass, (x, tip))
     return jnp.max(jnp.abs(tip - tip_fine)) * 16.0 / 15.0
 
 
