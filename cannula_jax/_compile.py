@@ -85,9 +85,9 @@ def computed_once(x):
     CPU (the barrier is expanded away before fusion), but a loop boundary does: `x` leaves
     through a one-trip `while_loop`, whose trip count XLA cannot fold (it starts from a
     runtime value: one trip, or none where `x` starts with NaN, which then gives NaN).
-    Under `vmap` it is one loop for the whole batch. Measured on the lumped model's grid
-    search (2 000 actuations vmapped, one core): 62 -> 40 us per actuation (paper robot),
-    233 -> 115 us (four tubes).
+    Under `vmap` it is one loop for the whole batch. Measured on the start table of
+    `_guess` (its two uses in `lumped_minima`, with the picks by argmin; 2 000 actuations
+    vmapped, one core): 71 -> 42 us per actuation (paper robot), 255 -> 93 us (four tubes).
     """
     import jax
     import jax.numpy as jnp
