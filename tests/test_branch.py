@@ -120,3 +120,31 @@ def test_out_of_range_parameter_inside_jit_is_flagged():
     bad, result = tip(19.0)
     assert int(result) == int(cj.RESULTS.invalid_parameters._value)
     assert np.all(np.isnan(np.asarray(bad)))
+
+
+def test_the_start_search_picks_in_stable_argsort_order():
+    from cannula_jax._guess import smallest
+
+    rng = np.random.default_rng(3)
+    values = np.round(rng.normal(size=40), 1)  # many ties
+    values[[3, 17, 29]] = np.inf  # not local minima
+    values[[8]] = np.nan
+    picked = jax.jit(lambda v: smallest(v, 12))(jnp.asarray(values))
+    expected = np.argsort(np.where(np.isnan(values), np.inf, values), kind="stable")[:12]
+    np.testing.assert_array_equal(np.asarray(picked), expected)
+    # More picks than finite entries: the rest in index order, none twice.
+    few = np.full(6, np.inf)
+    few[4] = 1.0
+    np.testing.assert_array_equal(np.asarray(smallest(jnp.asarray(few), 6)), [4, 0, 1, 2, 3, 5])
+
+
+def test_computed_once_is_the_identity_under_jit_vmap_and_jvp():
+    from cannula_jax._compile import computed_once
+
+    x = jnp.linspace(0.1, 2.0, 7)
+    f = lambda v: computed_once(jnp.sin(v)) * 2.0  # noqa: E731
+    assert_close("jit", jax.jit(f)(x), 2.0 * np.sin(np.asarray(x)), atol=1e-15)
+    assert_close("vmap", jax.vmap(f)(x[:, None])[:, 0], 2.0 * np.sin(np.asarray(x)), atol=1e-15)
+    _, tangent = jax.jvp(f, (x,), (jnp.ones_like(x),))
+    assert_close("jvp", tangent, 2.0 * np.cos(np.asarray(x)), atol=1e-15)
+    assert np.all(np.isnan(np.asarray(computed_once(jnp.array([np.nan, 1.0])))))
