@@ -91,10 +91,8 @@ def concrete_lengths(robot: Robot) -> np.ndarray | None:
     """The tube lengths as NumPy if they are concrete, else None. A function, not a method:
     on the per-call path of `solve`, an eqx Module's bound method costs tens of
     microseconds to build, and an eager `jnp.stack` more than that."""
-    try:
-        return np.array([np.asarray(t.length) for t in robot.tubes], dtype=float)
-    except Exception:  # jax.errors.TracerArrayConversionError and friends
-        return None
+    lengths = [_concrete(t.length) for t in robot.tubes]
+    return None if any(v is None for v in lengths) else np.array(lengths, dtype=float)
 
 
 #: Tube tips (and other cuts) closer than this fraction of the longest tube are flush: the

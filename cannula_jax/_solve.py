@@ -338,8 +338,8 @@ def _error_estimate(field, rotation, x, secs, integrator, substeps, tip, jacobia
     steps at the root of the finer discretisation, against the tip with the default steps.
     The finer root is one Newton step away, $x_2 = x - J^{-1}c_2(x)$, with the default
     discretisation's Jacobian $J$ (it differs from the finer one's by the discretisation
-    error, so $x_2$ is the finer root to second order in that error): two finer passes (one loop)
-    without tangents. For an order-$q$ method the error of the coarse tip is
+    error, so $x_2$ is the finer root to second order in that error): two finer passes
+    without tangents, in one loop. For an order-$q$ method the error of the coarse tip is
     $|p - p_2|\,2^q/(2^q - 1)$; $q = 4$ (the embedded order) keeps the estimate on the
     safe side. NaN for integrators other than [`FixedSteps`][]."""
     if not isinstance(integrator, FixedSteps):
