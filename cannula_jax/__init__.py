@@ -14,7 +14,10 @@ from ._calibrate import (
     IdentifiabilityWarning as IdentifiabilityWarning,
     calibrate as calibrate,
 )
-from ._compile import compiler_options as compiler_options
+from ._compile import (
+    compiler_options as compiler_options,
+    enable_loop_kernels as enable_loop_kernels,
+)
 from ._equilibria import (
     Equilibria as Equilibria,
     SnapCheck as SnapCheck,

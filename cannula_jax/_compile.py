@@ -45,6 +45,74 @@ def compiler_options() -> dict:
     return options
 
 
+#: The XLA:CPU backend option behind [`enable_loop_kernels`][].
+LOOP_KERNEL_OPTION = "xla_cpu_small_while_loop_byte_threshold"
+
+
+def enable_loop_kernels(byte_threshold: int = 1_000_000) -> bool:
+    r"""Let XLA:CPU compile every loop that moves fewer than `byte_threshold` bytes per
+    iteration as one kernel: for the lowest latency of single solves, tip Jacobians and
+    anything that loops over them (inverse kinematics, calibration).
+
+    XLA:CPU otherwise runs a loop body as a sequence of small kernels ("thunks"), one
+    call each per Runge--Kutta stage, and where a body holds a buffer over 512 bytes, as a
+    dataflow graph whose thunks it hands between the threads of its pool. A single solve is
+    mostly such loops over per-tube scalars and 3x3 frames, so that overhead is most of
+    its time: measured on this project's 2-core VM (jax 0.10.2), the paper case's warm
+    solve takes 0.5--0.8 ms instead of 1.0--1.2 ms and its tip Jacobian 0.7 ms instead of
+    1.4 ms (see the README's *Speed* section). Batches (`solve_batch`, whose loops run over
+    many lanes and move more than that per iteration) are unchanged, and so are the
+    answers, to round-off.
+
+    It is a process-wide XLA flag (`--xla_backend_extra_options=
+    xla_cpu_small_while_loop_byte_threshold=N` in `XLA_FLAGS`), read once, when JAX's
+    backend starts: call this first thing, before any JAX computation. It also applies to
+    your own programs in the process (compiling loops as kernels lengthens their compile
+    by a little). The library never calls it itself.
+
+    **Returns:** True if the flag is set for this process; False, with a warning, where
+    JAX's backend is already running, or where `XLA_FLAGS` already has
+    `--xla_backend_extra_options` of its own (XLA reads one; yours is left as it is).
+    """
+    import os
+    import warnings
+
+    from jax._src import xla_bridge
+
+    if isinstance(byte_threshold, bool) or not isinstance(byte_threshold, int):
+        raise TypeError(
+            f"enable_loop_kernels: `byte_threshold` must be an int; got {byte_threshold!r}."
+        )
+    if byte_threshold < 0:
+        raise ValueError(
+            f"enable_loop_kernels: `byte_threshold` must be >= 0 (0 turns the kernels off); "
+            f"got {byte_threshold}."
+        )
+    flags = os.environ.get("XLA_FLAGS", "")
+    wanted = f"{LOOP_KERNEL_OPTION}={byte_threshold}"
+    if xla_bridge.backends_are_initialized():
+        warnings.warn(
+            "enable_loop_kernels: JAX's backend is already running, and XLA reads XLA_FLAGS "
+            "only when it starts; nothing changed. Call it before the first JAX computation "
+            "(first thing in the script).",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        return False
+    if "xla_backend_extra_options" in flags:
+        if wanted in flags:
+            return True
+        warnings.warn(
+            "enable_loop_kernels: XLA_FLAGS already has --xla_backend_extra_options "
+            f"({flags!r}); it is left as it is. Add {wanted} to it yourself.",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_extra_options={wanted}".strip()
+    return True
+
+
 def jit(fun):
     """`eqx.filter_jit(fun)`, compiled with [`compiler_options`][] when called at the top
     level (JAX takes compiler options only there: under a caller's `jit`, `vmap` or `grad`

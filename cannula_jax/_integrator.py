@@ -323,6 +323,7 @@ def integrate(
     points = integrator.points_per_section
     fractions = np.arange(1, points + 1) / points
     keep = (lambda y: y) if saved is None else saved
+    pack, unpack = _packing(keep, y0) if save else (None, None)
 
     def body(carry, item):
         y, acc = carry
@@ -374,12 +375,38 @@ def integrate(
         # Outside vmap (or with an unbatched `on`) this is a real branch; under vmap with a
         # batched `on` it becomes a select (both run).
         y1, ys, acc = jax.lax.cond(on, run, skip, y, acc)
-        return (y1, acc), ys
+        return (y1, acc), (pack(ys) if save else None)
 
     (y1, acc), ys = jax.lax.scan(body, (y0, acc0), (sections, active))
     if save:
-        ys = jtu.tree_map(lambda v: v.reshape((-1,) + v.shape[2:]), ys)
+        ys = unpack(ys.reshape(-1, ys.shape[-1]))
     return y1, ys, acc
+
+
+def _packing(keep: Callable, y0: PyTree) -> tuple[Callable, Callable]:
+    """Pack a section's saved points (the leaves of `keep(y)`, stacked over the points)
+    into one `(points, size)` array, and unpack the `(..., size)` result.
+
+    Why: XLA:CPU runs the thunks of a loop body as a dataflow graph on its thread pool
+    unless every buffer in it has at most 512 bytes (then in order, on one thread). The
+    section loop writes its points into the whole backbone's buffers, which are larger:
+    one write there instead of one per leaf leaves that body next to nothing to hand to
+    another thread (on this project's 2-core VM a hand-off costs microseconds). The step
+    loops inside a section keep a buffer per leaf (`points` rows each, small)."""
+    leaves, structure = jtu.tree_flatten(jax.eval_shape(keep, y0))
+    shapes = [leaf.shape for leaf in leaves]
+    cuts = np.cumsum([int(np.prod(shape)) for shape in shapes])[:-1]
+
+    def pack(ys):
+        parts = jtu.tree_leaves(ys)
+        return jnp.concatenate([v.reshape(v.shape[0], -1) for v in parts], axis=-1)
+
+    def unpack(flat):
+        parts = jnp.split(flat, cuts, axis=-1)
+        lead = flat.shape[:-1]
+        return jtu.tree_unflatten(structure, [v.reshape(lead + s) for v, s in zip(parts, shapes)])
+
+    return pack, unpack
 
 
 #: `static_substeps` of the robots seen lately, by the robot's numbers (evaluating the rule

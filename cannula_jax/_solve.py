@@ -355,6 +355,10 @@ def _error_estimate(field, rotation, x, secs, integrator, substeps, tip, jacobia
     else:
         fine, fine_substeps = integrator, 2 * substeps
 
+    # Inverted once, out of the loop, and applied elementwise in it: a LAPACK call (or a
+    # `dot`) in the loop would keep XLA:CPU from compiling the loop as one kernel.
+    inverse = jnp.linalg.inv(jacobian)
+
     def fine_pass(i, carry):
         # Pass 0 at x gives the Newton step to the finer root; pass 1 there gives its tip.
         # One loop of two passes, not two passes: the compiled program has one copy of
@@ -363,7 +367,7 @@ def _error_estimate(field, rotation, x, secs, integrator, substeps, tip, jacobia
         end = shoot(
             field, rotation, at, secs, fine, fine_substeps, kinematics=True, differentiable=False
         ).end
-        step = jnp.linalg.solve(jacobian, conditions(field, end))
+        step = jnp.sum(inverse * conditions(field, end)[None, :], axis=1)
         return jnp.where(i == 0, x - step, at), end.position
 
     _, tip_fine = jax.lax.fori_loop(0, 2, fine_pass, (x, tip))

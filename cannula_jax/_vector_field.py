@@ -200,14 +200,10 @@ class Field(eqx.Module):
                 if v is not None:
                     out[name] = jnp.stack([-My * v[2], Mx * v[2], My * v[0] - Mx * v[1]])
         if F is not None:
-            zero = jnp.zeros_like(Mx)
-            # F' = F hat(Mx, My, 0)
-            out["frame"] = F @ jnp.stack(
-                [
-                    jnp.stack([zero, zero, My]),
-                    jnp.stack([zero, zero, -Mx]),
-                    jnp.stack([-My, Mx, zero]),
-                ]
+            # F' = F hat(Mx, My, 0), column by column: elementwise, where a matrix product
+            # is a `dot` that keeps XLA:CPU from compiling a loop with it as one kernel.
+            out["frame"] = jnp.stack(
+                [-My * F[:, 2], Mx * F[:, 2], My * F[:, 0] - Mx * F[:, 1]], axis=1
             )
         if y.turn is not None:
             # (F theta^)' = (F hat(Omega))' gives theta' = delta Omega - Omega x theta. A zero

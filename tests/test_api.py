@@ -1,5 +1,7 @@
 """jit, vmap, grad, warm starts, precurvature kinds."""
 
+import os
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -62,6 +64,58 @@ def test_compiler_options_are_accepted_and_every_compile_path_gives_one_answer(t
     closure = jax.jit(lambda: cj.solve(test_robot, a, b, throw=False).tip_position)()
     assert_close("traced", traced, direct, atol=1e-12)
     assert_close("closure", closure, direct, atol=1e-12)
+
+
+LOOP_KERNEL_SCRIPT = """
+import json, os, sys
+import cannula_jax as cj
+took = cj.enable_loop_kernels()  # before any JAX computation
+import jax
+import jax.numpy as jnp
+jax.config.update("jax_enable_x64", True)
+robot = cj.examples.three_tube_test_robot()
+a = jnp.array([0.3, -1.0, 2.0])
+b = jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION)
+sol = cj.solve(robot, a, b)
+print(json.dumps(dict(took=took, flags=os.environ["XLA_FLAGS"],
+    tip=sol.tip_position.tolist(), margin=float(sol.stability_margin),
+    jacobian=cj.tip_jacobian(robot, a, b).tolist())))
+"""
+
+
+def test_loop_kernels_give_the_same_equilibrium_and_only_before_jax_starts(test_robot):
+    import json
+    import pathlib
+    import subprocess
+    import sys
+
+    root = pathlib.Path(__file__).parent.parent
+    done = subprocess.run(
+        [sys.executable, "-c", LOOP_KERNEL_SCRIPT],
+        check=True,
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    child = json.loads(done.stdout.strip().splitlines()[-1])
+    assert child["took"] is True
+    assert "xla_cpu_small_while_loop_byte_threshold=1000000" in child["flags"]
+    # The same program compiled with its loops as kernels: the same numbers to round-off.
+    a = jnp.array([0.3, -1.0, 2.0])
+    b = jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION)
+    sol = cj.solve(test_robot, a, b)
+    assert_close("tip", np.asarray(child["tip"]), sol.tip_position, atol=1e-12)
+    assert_close("margin", child["margin"], sol.stability_margin, atol=0.0, rtol=1e-8)
+    jacobian = cj.tip_jacobian(test_robot, a, b)
+    assert_close("jacobian", np.asarray(child["jacobian"]), jacobian, atol=1e-9)
+    # Here JAX's backend runs already: nothing changes, and the caller is told.
+    before = os.environ.get("XLA_FLAGS")
+    with pytest.warns(RuntimeWarning, match="already running"):
+        assert cj.enable_loop_kernels() is False
+    assert os.environ.get("XLA_FLAGS") == before
+    with pytest.raises(ValueError, match="byte_threshold"):
+        cj.enable_loop_kernels(-1)
 
 
 def test_the_step_rule_memo_tells_robots_apart():
