@@ -11,7 +11,9 @@ and p10, blocking on the outputs), batched throughput of `jax.vmap(cj.solve)` an
 `cj.solve_batch` at each batch size, tip-Jacobian time against solve time, peak memory,
 tip error against a tight `cj.Adaptive` reference, fraction converged and stable, and the
 SciPy shooting (solve_ivp DOP853 + root) and solve_bvp baselines of `benchmarks/baselines.py`
-on the same equations, checking that they agree with us. It prints a table, writes every
+on the same equations, checking that they agree with us; then the command line's latency
+(`benchmarks/cli_latency.py`) and single solves with `cj.enable_loop_kernels()` in fresh
+processes (`benchmarks/loop_kernels.py`). It prints a table, writes every
 figure to a JSON file and draws a work-precision plot (tip error against time per solve
 for the integrator and step choices).
 
@@ -116,6 +118,18 @@ def main():
 
     report["cli"] = cli_latency.run(repeats=1 if args.size == "tiny" else 3)
     cli_latency.report(report["cli"])
+    from benchmarks import loop_kernels
+
+    report["loop_kernels"] = loop_kernels.run(
+        size["cases"],
+        rounds=1 if args.size == "tiny" else 2,
+        repeats=size["repeats"] * 4,
+        dtype="float32" if args.float32 else "float64",
+    )
+    loop_kernels.report(
+        report["loop_kernels"],
+        {k: c["scipy_shooting"]["median_ms"] for k, c in report["cases"].items()},
+    )
     if args.calibration:
         from benchmarks import calibration
 
