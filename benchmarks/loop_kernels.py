@@ -10,11 +10,7 @@ from Python. Reported: the median over rounds of each process's median.
 """
 
 import argparse
-import json
 import os
-import pathlib
-import subprocess
-import sys
 
 import numpy as np
 
@@ -50,16 +46,9 @@ print(json.dumps(dict(took=took, rows=rows)))
 
 
 def _process(mode, cases, repeats, dtype):
-    root = pathlib.Path(__file__).resolve().parent.parent
-    done = subprocess.run(
-        [sys.executable, "-c", SCRIPT, mode, dtype, str(repeats), *cases],
-        cwd=root,
-        env=dict(os.environ),
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    from benchmarks.suite import json_from_script
+
+    return json_from_script(SCRIPT, mode, dtype, repeats, *cases)
 
 
 def run(cases=("paper", "staggered", "helical"), rounds=2, repeats=200, dtype="float64"):

@@ -157,19 +157,18 @@ print(json.dumps(row))
 """
 
 
-def fresh_process_memory(key, count, seed):
-    """Peak memory of `solve_batch` on `count` configurations in a process of its own (the
-    main process's high-water mark includes every program compiled before)."""
+def json_from_script(script: str, *args) -> dict:
+    """Run `script` (Python source) with `args` in a fresh process at the repository root,
+    with this process's environment, and parse the JSON its last line of output holds."""
     import json
     import os
     import pathlib
     import subprocess
     import sys
 
-    dtype = "float64" if jnp.result_type(float) == jnp.float64 else "float32"
     root = pathlib.Path(__file__).resolve().parent.parent
     done = subprocess.run(
-        [sys.executable, "-c", MEMORY_SCRIPT, key, str(count), dtype, str(seed)],
+        [sys.executable, "-c", script, *(str(a) for a in args)],
         cwd=root,
         env=dict(os.environ),
         capture_output=True,
@@ -177,6 +176,13 @@ def fresh_process_memory(key, count, seed):
         check=True,
     )
     return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def fresh_process_memory(key, count, seed):
+    """Peak memory of `solve_batch` on `count` configurations in a process of its own (the
+    main process's high-water mark includes every program compiled before)."""
+    dtype = "float64" if jnp.result_type(float) == jnp.float64 else "float32"
+    return json_from_script(MEMORY_SCRIPT, key, count, dtype, seed)
 
 
 def case(robot, base_translation, spread, fixed_rotation, size, seed):
