@@ -90,6 +90,13 @@ def enable_loop_kernels(byte_threshold: int = 1_000_000) -> bool:
         )
     flags = os.environ.get("XLA_FLAGS", "")
     wanted = f"{LOOP_KERNEL_OPTION}={byte_threshold}"
+    # The backend options already given: `--xla_backend_extra_options=k=v,k=v`.
+    given = [
+        option
+        for flag in flags.split()
+        if flag.startswith("--xla_backend_extra_options=")
+        for option in flag.split("=", 1)[1].split(",")
+    ]
     if xla_bridge.backends_are_initialized():
         warnings.warn(
             "enable_loop_kernels: JAX's backend is already running, and XLA reads XLA_FLAGS "
@@ -99,8 +106,8 @@ def enable_loop_kernels(byte_threshold: int = 1_000_000) -> bool:
             stacklevel=2,
         )
         return False
-    if "xla_backend_extra_options" in flags:
-        if wanted in flags:
+    if any(flag.startswith("--xla_backend_extra_options") for flag in flags.split()):
+        if wanted in given:
             return True
         warnings.warn(
             "enable_loop_kernels: XLA_FLAGS already has --xla_backend_extra_options "

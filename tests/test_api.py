@@ -1,6 +1,10 @@
 """jit, vmap, grad, warm starts, precurvature kinds."""
 
+import json
 import os
+import pathlib
+import subprocess
+import sys
 
 import equinox as eqx
 import jax
@@ -84,11 +88,6 @@ print(json.dumps(dict(took=took, flags=os.environ["XLA_FLAGS"],
 
 
 def test_loop_kernels_give_the_same_equilibrium_and_only_before_jax_starts(test_robot):
-    import json
-    import pathlib
-    import subprocess
-    import sys
-
     root = pathlib.Path(__file__).parent.parent
     done = subprocess.run(
         [sys.executable, "-c", LOOP_KERNEL_SCRIPT],
