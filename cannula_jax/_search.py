@@ -41,8 +41,12 @@ from ._shooting import newton_step
 TAIL_MIN_LANES = 32
 TAIL_FACTOR = 8
 
-#: A Newton step (in units of the tolerance) below which convergence may be predicted.
+#: A Newton step below which convergence may be predicted: in units of the tolerance, and
+#: relative to $1 + |x|$ (whichever is smaller). Both are what the quadratic regime needs:
+#: with float64's default tolerance (1e-10) they coincide; float32's (1e-4) would make the
+#: first alone accept a step of 1 1/m.
 _PREDICT_BELOW = 1e4
+_PREDICT_BELOW_RELATIVE = 1e-6
 
 #: The relative step below which an intermediate load step of the continuation hands over
 #: to the next.
@@ -176,7 +180,12 @@ def lanes(
         # pass fewer per start where convergence is quadratic (steps of 1e-2, 6e-7, ...
         # accept after the second), with the root as accurate as the tolerance asks.
         size = jnp.max(jnp.abs(delta) / (atol + rtol * jnp.abs(new)), axis=1)
-        predicted = (size < _PREDICT_BELOW) & (size * size < lane["prev"])
+        relative = jnp.max(jnp.abs(delta) / (1.0 + jnp.abs(new)), axis=1)
+        predicted = (
+            (size < _PREDICT_BELOW)
+            & (relative < _PREDICT_BELOW_RELATIVE)
+            & (size * size < lane["prev"])
+        )
         converged = (small | predicted) & finite
         continued = is_continued(j)
         # A load step before the last only has to bring the next one within Newton's reach:

@@ -254,3 +254,18 @@ def test_derivatives_in_rotation_and_translation_match_finite_differences(test_r
             minus[which] = x.at[i].add(-h)
             fd = (tip(*plus) - tip(*minus)) / (2 * h)
             np.testing.assert_allclose(J[:, i], fd, rtol=1e-6, atol=1e-9)
+
+
+def test_float32_converges_where_a_first_small_step_is_not_yet_the_root():
+    # In float32 the tolerance is 1e-4 1/m, so "1e4 tolerances" alone once accepted a first
+    # Newton step of 1 1/m as converged (29 % of the paper robot's random rotations came
+    # back as residual_too_large). The tip must match float64's within the library's 1 um.
+    rotations = [[0.86055566, -1.44647274, -2.88414841], [0.3, -1.0, 2.0], [2.5, 0.4, -1.2]]
+    robot = cj.examples.paper_robot()
+    with jax.enable_x64(False):
+        robot32 = cj.examples.paper_robot()
+        sols32 = [cj.solve(robot32, jnp.asarray(a, jnp.float32), throw=False) for a in rotations]
+        assert all(bool(s.converged) for s in sols32)
+        tips32 = np.stack([np.asarray(s.tip_position, np.float64) for s in sols32])
+    tips64 = np.stack([np.asarray(cj.solve(robot, jnp.asarray(a)).tip_position) for a in rotations])
+    assert_close("tip_position float32 vs float64", tips32, tips64, atol=1e-6)
