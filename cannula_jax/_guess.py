@@ -139,6 +139,34 @@ def bending_terms(P, Q, phi):
     return gradient, hessian, energy
 
 
+def grid_bending_energy(P, Q, phi0, relative: np.ndarray):
+    r"""$E_b(\phi^0 + d)$ (up to its constant, as in [`bending_terms`][]) at every row $d$ of
+    the constant `(points, n)` grid `relative` (any common rotation of a row changes nothing:
+    $E_b$ depends on the differences only).
+
+    With $\Delta_{ij} = \phi^0_i - \phi^0_j$ and the grid's $r_{ij} = d_i - d_j$,
+    $$P_{ij}\cos(\Delta_{ij} + r_{ij}) - Q_{ij}\sin(\Delta_{ij} + r_{ij})
+    = a_{ij}\cos r_{ij} - b_{ij}\sin r_{ij},$$
+    $a_{ij} = P_{ij}\cos\Delta_{ij} - Q_{ij}\sin\Delta_{ij}$,
+    $b_{ij} = P_{ij}\sin\Delta_{ij} + Q_{ij}\cos\Delta_{ij}$: $n$ cosines and sines per
+    configuration and a product with constant tables, where evaluating $E_b$ point by point
+    takes $2n$ transcendental functions per point (a third of the start table's time)."""
+    n = phi0.shape[0]
+    pairs = [(i, j) for i in range(n) for j in range(n) if i != j]
+    if not pairs:
+        return jnp.zeros(relative.shape[0], phi0.dtype)
+    r = np.stack([relative[:, i] - relative[:, j] for i, j in pairs], axis=1)
+    c, sn = jnp.cos(phi0), jnp.sin(phi0)
+    a, b = [], []
+    for i, j in pairs:
+        cos, sin = c[i] * c[j] + sn[i] * sn[j], sn[i] * c[j] - c[i] * sn[j]
+        a.append(P[i, j] * cos - Q[i, j] * sin)
+        b.append(P[i, j] * sin + Q[i, j] * cos)
+    dtype = phi0.dtype
+    cos_r, sin_r = jnp.asarray(np.cos(r), dtype), jnp.asarray(np.sin(r), dtype)
+    return -0.5 * (cos_r @ jnp.stack(a) - sin_r @ jnp.stack(b))
+
+
 def rigid_guess(field, P, Q, phi):
     r"""$\zeta^{(0)}(\phi) = -\nabla E_b(\phi) / GJ$."""
     gradient, _, _ = bending_terms(P, Q, [phi[i] for i in range(phi.shape[0])])
@@ -225,10 +253,14 @@ def lumped_minima(field, rotation, P, Q, count: int, iterations: int = 12):
     # The bending energy depends on the relative angles only, so each grid point gets the
     # common rotation that minimises the springs' energy exactly.
     per = grid_size(n)
-    relative = jnp.asarray(relative_grid(n, per), dtype)
-    grid = relative - (relative @ spring / jnp.sum(spring))[:, None]
+    relative = relative_grid(n, per)
+    grid = jnp.asarray(relative, dtype)
+    grid = grid - (grid @ spring / jnp.sum(spring))[:, None]
     # Stored once: the neighbour tests and the picks below read every point several times.
-    on_grid = computed_once(local([grid[:, i] for i in R])[2])
+    on_grid = computed_once(
+        grid_bending_energy(P, Q, phi0, relative)
+        + sum(0.5 * spring[i] * grid[:, i] ** 2 for i in R)
+    )
     if n > 1:
         table = on_grid.reshape((per,) * (n - 1))
         lowest = jnp.ones(table.shape, bool)

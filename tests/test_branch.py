@@ -148,3 +148,26 @@ def test_computed_once_is_the_identity_under_jit_vmap_and_jvp():
     _, tangent = jax.jvp(f, (x,), (jnp.ones_like(x),))
     assert_close("jvp", tangent, 2.0 * np.cos(np.asarray(x)), atol=1e-15)
     assert np.all(np.isnan(np.asarray(computed_once(jnp.array([np.nan, 1.0])))))
+
+
+def test_grid_energies_from_tables_equal_the_energy_point_by_point():
+    # E_b on the start search's grid comes from n cosines and a product with constant
+    # tables (angle addition); the definition, the pairwise sum of
+    # P cos(phi_i - phi_j) - Q sin(phi_i - phi_j), evaluated here in NumPy point by point.
+    from cannula_jax._guess import grid_bending_energy, relative_grid
+
+    rng = np.random.default_rng(5)
+    for n, per in ((2, 32), (3, 12), (4, 8)):
+        P = rng.normal(size=(n, n))
+        P = P + P.T
+        Q = rng.normal(size=(n, n))
+        Q = Q - Q.T
+        phi0 = rng.uniform(-np.pi, np.pi, n)
+        relative = relative_grid(n, per)
+        shift = rng.normal(size=(relative.shape[0], 1))  # a common rotation changes nothing
+        phi = phi0[None, :] + relative + shift
+        diff = phi[:, :, None] - phi[:, None, :]
+        off = 1.0 - np.eye(n)  # pairs i != j
+        expected = -0.5 * np.sum(off * (P * np.cos(diff) - Q * np.sin(diff)), axis=(1, 2))
+        actual = grid_bending_energy(jnp.asarray(P), jnp.asarray(Q), jnp.asarray(phi0), relative)
+        assert_close(f"grid energy, {n} tubes", actual, expected, atol=1e-12)
