@@ -12,8 +12,9 @@ and p10, blocking on the outputs), batched throughput of `jax.vmap(cj.solve)` an
 tip error against a tight `cj.Adaptive` reference, fraction converged and stable, and the
 SciPy shooting (solve_ivp DOP853 + root) and solve_bvp baselines of `benchmarks/baselines.py`
 on the same equations, checking that they agree with us; then the command line's latency
-(`benchmarks/cli_latency.py`) and single solves with `cj.enable_loop_kernels()` in fresh
-processes (`benchmarks/loop_kernels.py`). It prints a table, writes every
+(`benchmarks/cli_latency.py`), single solves with `cj.enable_loop_kernels()` in fresh
+processes (`benchmarks/loop_kernels.py`) and, unless `--float32`, `solve_batch` in float32
+against float64 with float32's accuracy (`benchmarks/float32.py`). It prints a table, writes every
 figure to a JSON file and draws a work-precision plot (tip error against time per solve
 for the integrator and step choices).
 
@@ -130,6 +131,13 @@ def main():
         report["loop_kernels"],
         {k: c["scipy_shooting"]["median_ms"] for k, c in report["cases"].items()},
     )
+    if not args.float32:
+        from benchmarks import float32
+
+        report["float32"] = float32.run(
+            size["cases"], count=max(size["batches"]), rounds=1 if args.size == "tiny" else 3
+        )
+        float32.report(report["float32"])
     if args.calibration:
         from benchmarks import calibration
 
