@@ -1,12 +1,16 @@
-"""Single-solve latency with and without `cj.enable_loop_kernels()`, in fresh processes.
+"""Single-solve latency by default, with `cj.enable_loop_kernels()`, and with
+`cj.enable_loop_kernels(one_core=True)`, in fresh processes.
 
     python -m benchmarks.loop_kernels [--cases paper staggered helical] [--rounds 2]
 
-The option is an XLA flag read once per process, so each configuration runs in processes
-of its own, in turn (default, kernels, default, kernels, ...: a noisy machine slows both
-alike), each compiling the benchmark's single `solve` and tip Jacobian of every case (robot a
-constant, `cj.compiler_options()`), timing them side by side, and timing `cj.solve` called
-from Python. Reported: the median over rounds of each process's median.
+The option is an XLA flag read once per process (and `one_core` pins the process), so each
+configuration runs in processes of its own, in turn (default, kernels, one core, default,
+...: a noisy machine slows all alike), each compiling the benchmark's single `solve` and tip
+Jacobian of every case (robot a constant, `cj.compiler_options()`), timing each alone
+(as a loop of solves sees it) and both in turn (for their ratio), timing `cj.solve` called
+from Python, and timing SciPy shooting
+(`baselines.shooting`) on the same configuration in the same process, for the ratio.
+Reported: the median over rounds of each process's median.
 """
 
 import argparse
@@ -15,13 +19,19 @@ import os
 import numpy as np
 
 SCRIPT = """
-import json, sys, time
+import json, os, sys, time
 import cannula_jax as cj
-took = cj.enable_loop_kernels() if sys.argv[1] == "kernels" else False
+mode = sys.argv[1]
+if mode == "one_core":  # one XLA host device: several on one core cost more than pinning saves
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    keep = [f for f in flags if not f.startswith("--xla_force_host_platform_device_count")]
+    os.environ["XLA_FLAGS"] = " ".join(keep)
+took = cj.enable_loop_kernels(one_core=mode == "one_core") if mode != "default" else False
 import jax
 import jax.numpy as jnp
 jax.config.update("jax_enable_x64", sys.argv[2] == "float64")
-from benchmarks import suite
+import numpy as np
+from benchmarks import baselines, suite
 from benchmarks.run import timed, timed_side_by_side
 repeats = int(sys.argv[3])
 rows = {}
@@ -34,12 +44,22 @@ for key in sys.argv[4:]:
     compile_s = time.perf_counter() - t0
     jac = suite.jit(lambda a, b: cj.tip_jacobian(robot, a, b)).lower(a0, b0).compile()
     jax.block_until_ready((compiled(a0, b0), jac(a0, b0)))
-    (solve_s, _), (jac_s, _) = timed_side_by_side([compiled, jac], a0, b0, repeats=repeats)
+    # Each alone (what a loop of solves sees), then in turn for their ratio.
+    solve_s, _ = timed(compiled, a0, b0, repeats=repeats)
+    jac_s, _ = timed(jac, a0, b0, repeats=repeats)
+    pairs = timed_side_by_side([compiled, jac], a0, b0, repeats=repeats)
+    (pair_solve_s, _), (pair_jac_s, _) = pairs
     direct = lambda a, b: cj.solve(robot, a, b, throw=False)
     jax.block_until_ready(direct(a0, b0))
     direct_s, _ = timed(direct, a0, b0, repeats=repeats)
+    scipy = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        baselines.shooting(robot, np.asarray(fixed), np.asarray(base))
+        scipy.append(time.perf_counter() - t0)
     rows[key] = dict(compile_solve_s=compile_s, single_ms=1e3 * solve_s, jacobian_ms=1e3 * jac_s,
-                     direct_ms=1e3 * direct_s,
+                     direct_ms=1e3 * direct_s, scipy_ms=1e3 * float(np.median(scipy)),
+                     jacobian_ratio=pair_jac_s / pair_solve_s,
                      tip=[float(v) for v in compiled(a0, b0).tip_position])
 print(json.dumps(dict(took=took, rows=rows)))
 """
@@ -52,13 +72,13 @@ def _process(mode, cases, repeats, dtype):
 
 
 def run(cases=("paper", "staggered", "helical"), rounds=2, repeats=200, dtype="float64"):
-    """`{mode: {case: {figure: median over rounds}}}` for mode "default" and "kernels", and
-    the largest tip difference between the two (m)."""
-    runs = {"default": [], "kernels": []}
+    """`{mode: {case: {figure: median over rounds}}}` for mode "default", "kernels" and
+    "one_core", and the largest tip difference from the default (m)."""
+    runs = {"default": [], "kernels": [], "one_core": []}
     for _ in range(rounds):
         for mode in runs:
             out = _process(mode, cases, repeats, dtype)
-            if mode == "kernels" and not out["took"]:
+            if mode != "default" and not out["took"]:
                 raise RuntimeError("enable_loop_kernels did not take effect in a fresh process")
             runs[mode].append(out["rows"])
     result = {}
@@ -66,19 +86,22 @@ def run(cases=("paper", "staggered", "helical"), rounds=2, repeats=200, dtype="f
         result[mode] = {
             key: {
                 name: float(np.median([r[key][name] for r in rows]))
-                for name in ("compile_solve_s", "single_ms", "jacobian_ms", "direct_ms")
+                for name in (
+                    "compile_solve_s",
+                    "single_ms",
+                    "jacobian_ms",
+                    "direct_ms",
+                    "scipy_ms",
+                    "jacobian_ratio",
+                )
             }
             for key in cases
         }
     result["max_tip_diff_m"] = max(
         float(
-            np.max(
-                np.abs(
-                    np.asarray(runs["kernels"][0][key]["tip"])
-                    - np.asarray(runs["default"][0][key]["tip"])
-                )
-            )
+            np.max(np.abs(np.asarray(runs[mode][0][key]["tip"]) - runs["default"][0][key]["tip"]))
         )
+        for mode in ("kernels", "one_core")
         for key in cases
     )
     result["rounds"] = rounds
@@ -86,22 +109,30 @@ def run(cases=("paper", "staggered", "helical"), rounds=2, repeats=200, dtype="f
 
 
 def report(result, scipy_ms=None):
-    """Print the table; `scipy_ms`: SciPy shooting's median per case, for the ratio."""
-    print("\n== single solve with cj.enable_loop_kernels() (fresh processes, in turn) ==")
+    """Print the table; `scipy_ms`: SciPy shooting's median per case in the main run, for a
+    second ratio (each process also times SciPy on its own configuration)."""
+    print("\n== single solve: default, cj.enable_loop_kernels(), and one_core=True ==")
+    print("   (fresh processes, in turn; vs SciPy shooting timed in the same process)")
     for key, base in result["default"].items():
-        fast = result["kernels"][key]
-        line = (
-            f"  {key:10s} solve {base['single_ms']:.3f} -> {fast['single_ms']:.3f} ms "
-            f"({base['single_ms'] / fast['single_ms']:.2f}x), tip Jacobian "
-            f"{base['jacobian_ms']:.3f} -> {fast['jacobian_ms']:.3f} ms "
-            f"({fast['jacobian_ms'] / fast['single_ms']:.2f}x a solve), from Python "
-            f"{base['direct_ms']:.3f} -> {fast['direct_ms']:.3f} ms, compile "
-            f"{base['compile_solve_s']:.1f} -> {fast['compile_solve_s']:.1f} s"
-        )
-        if scipy_ms and key in scipy_ms:
-            line += f", vs SciPy shooting {scipy_ms[key] / fast['single_ms']:.0f}x"
-        print(line)
-    print(f"  largest tip difference between the two: {result['max_tip_diff_m']:.1e} m")
+        print(f"  {key}:")
+        for mode, label in (
+            ("default", "default"),
+            ("kernels", "kernels"),
+            ("one_core", "one core"),
+        ):
+            row = result[mode][key]
+            line = (
+                f"    {label:9s} solve {row['single_ms']:.3f} ms "
+                f"({base['single_ms'] / row['single_ms']:.2f}x the default), tip Jacobian "
+                f"{row['jacobian_ms']:.3f} ms ({row['jacobian_ratio']:.2f}x a solve, in turn), "
+                f"from Python {row['direct_ms']:.3f} ms, compile "
+                f"{row['compile_solve_s']:.1f} s, SciPy shooting {row['scipy_ms']:.1f} ms: "
+                f"{row['scipy_ms'] / row['single_ms']:.0f}x"
+            )
+            if scipy_ms and key in scipy_ms:
+                line += f" ({scipy_ms[key] / row['single_ms']:.0f}x the main run's SciPy)"
+            print(line)
+    print(f"  largest tip difference from the default: {result['max_tip_diff_m']:.1e} m")
 
 
 def main():

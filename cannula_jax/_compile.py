@@ -49,7 +49,7 @@ def compiler_options() -> dict:
 LOOP_KERNEL_OPTION = "xla_cpu_small_while_loop_byte_threshold"
 
 
-def enable_loop_kernels(byte_threshold: int = 1_000_000) -> bool:
+def enable_loop_kernels(byte_threshold: int = 1_000_000, *, one_core: bool = False) -> bool:
     r"""Let XLA:CPU compile every loop that moves fewer than `byte_threshold` bytes per
     iteration as one kernel: for the lowest latency of single solves, tip Jacobians and
     anything that loops over them (inverse kinematics, calibration).
@@ -70,9 +70,24 @@ def enable_loop_kernels(byte_threshold: int = 1_000_000) -> bool:
     your own programs in the process (compiling loops as kernels lengthens their compile
     by a little). The library never calls it itself.
 
+    **One core.** With `one_core=True` the process is also pinned to one CPU core (the last
+    one it may run on; `os.sched_setaffinity`, Linux only), and so are the threads JAX
+    starts after it, and XLA's thread pool gets one thread (`NPROC=1`, unless `NPROC` is
+    set already). XLA:CPU still hands kernels between threads outside the loops (and inside
+    the search over starts); on one core such a hand-off is cheap, where waking a thread on
+    another core of a VM costs tens of microseconds. Measured on this project's 2-core VM:
+    the paper case's warm solve takes 0.26--0.28 ms instead of 0.54--0.66 ms with the
+    kernels alone (see the README's *Speed* section). It is how a
+    latency-bound control loop is usually run, and how the C++ codes of the field are
+    timed (one core); it halves what `solve_batch` can do (one core for every XLA device),
+    so use it in processes that solve one configuration at a time, with one XLA host device
+    (it warns where `XLA_FLAGS` asks for more: on one core they cost more than pinning
+    saves). Where the platform cannot pin threads it warns and only sets the flag.
+
     **Returns:** True if the flag is set for this process; False, with a warning, where
     JAX's backend is already running, or where `XLA_FLAGS` already has
     `--xla_backend_extra_options` of its own (XLA reads one; yours is left as it is).
+    Nothing is pinned where it returns False.
     """
     import os
     import warnings
@@ -83,6 +98,8 @@ def enable_loop_kernels(byte_threshold: int = 1_000_000) -> bool:
         raise TypeError(
             f"enable_loop_kernels: `byte_threshold` must be an int; got {byte_threshold!r}."
         )
+    if not isinstance(one_core, bool):
+        raise TypeError(f"enable_loop_kernels: `one_core` must be a bool; got {one_core!r}.")
     if byte_threshold < 0:
         raise ValueError(
             f"enable_loop_kernels: `byte_threshold` must be >= 0 (0 turns the kernels off); "
@@ -108,6 +125,8 @@ def enable_loop_kernels(byte_threshold: int = 1_000_000) -> bool:
         return False
     if any(flag.startswith("--xla_backend_extra_options") for flag in flags.split()):
         if wanted in given:
+            if one_core:
+                _pin_to_one_core()
             return True
         warnings.warn(
             "enable_loop_kernels: XLA_FLAGS already has --xla_backend_extra_options "
@@ -117,7 +136,52 @@ def enable_loop_kernels(byte_threshold: int = 1_000_000) -> bool:
         )
         return False
     os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_extra_options={wanted}".strip()
+    if one_core:
+        _pin_to_one_core()
     return True
+
+
+def _host_devices(flags: str) -> int:
+    """The host device count that `XLA_FLAGS` asks for (1 if it does not)."""
+    count = 1
+    for flag in flags.split():
+        if flag.startswith("--xla_force_host_platform_device_count="):
+            try:
+                count = int(flag.split("=", 1)[1])
+            except ValueError:
+                pass
+    return count
+
+
+def _pin_to_one_core() -> None:
+    """Pin the calling thread (and the threads it starts from now on: JAX's, when its backend
+    starts) to the last core it may run on."""
+    import os
+    import warnings
+
+    if not (hasattr(os, "sched_getaffinity") and hasattr(os, "sched_setaffinity")):
+        warnings.warn(
+            "enable_loop_kernels: this platform cannot pin threads to a core "
+            "(os.sched_setaffinity is Linux-only); one_core=True is ignored.",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return
+    devices = _host_devices(os.environ.get("XLA_FLAGS", ""))
+    if devices > 1:
+        # Measured (paper case, warm solve): 0.40-0.69 ms with two host devices on the one
+        # core, 0.28-0.31 ms with one.
+        warnings.warn(
+            f"enable_loop_kernels: XLA_FLAGS asks for {devices} host devices "
+            "(--xla_force_host_platform_device_count); on one core they make a solve slower "
+            "than one device does. Leave that flag out of a process with one_core=True.",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
+    # XLA sizes its CPU thread pool from NPROC where set: one thread per core here. Measured
+    # (paper case, warm solve, 3 processes each): 0.26-0.28 ms with it, 0.30-0.46 ms without.
+    os.environ.setdefault("NPROC", "1")
 
 
 def jit(fun):

@@ -73,7 +73,8 @@ def test_compiler_options_are_accepted_and_every_compile_path_gives_one_answer(t
 LOOP_KERNEL_SCRIPT = """
 import json, os, sys
 import cannula_jax as cj
-took = cj.enable_loop_kernels()  # before any JAX computation
+# Before any JAX computation; pinned to one core where the platform can (Linux).
+took = cj.enable_loop_kernels(one_core=hasattr(os, "sched_setaffinity"))
 import jax
 import jax.numpy as jnp
 jax.config.update("jax_enable_x64", True)
@@ -81,7 +82,15 @@ robot = cj.examples.three_tube_test_robot()
 a = jnp.array([0.3, -1.0, 2.0])
 b = jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION)
 sol = cj.solve(robot, a, b)
-print(json.dumps(dict(took=took, flags=os.environ["XLA_FLAGS"],
+# Every thread of the process (JAX's pools started after the call) on one core.
+cores = set()
+if hasattr(os, "sched_getaffinity"):
+    for task in os.listdir("/proc/self/task"):
+        with open(f"/proc/self/task/{task}/status") as f:
+            line = next(l for l in f if l.startswith("Cpus_allowed_list"))
+        cores.add(line.split()[1])
+print(json.dumps(dict(took=took, flags=os.environ["XLA_FLAGS"], cores=sorted(cores),
+    threads=len(os.listdir("/proc/self/task")) if cores else 0,
     tip=sol.tip_position.tolist(), margin=float(sol.stability_margin),
     jacobian=cj.tip_jacobian(robot, a, b).tolist())))
 """
@@ -100,6 +109,9 @@ def test_loop_kernels_give_the_same_equilibrium_and_only_before_jax_starts(test_
     child = json.loads(done.stdout.strip().splitlines()[-1])
     assert child["took"] is True
     assert "xla_cpu_small_while_loop_byte_threshold=1000000" in child["flags"]
+    if hasattr(os, "sched_getaffinity"):
+        assert child["threads"] > 1 and len(child["cores"]) == 1 and "," not in child["cores"][0]
+        assert "-" not in child["cores"][0]
     # The same program compiled with its loops as kernels: the same numbers to round-off.
     a = jnp.array([0.3, -1.0, 2.0])
     b = jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION)
@@ -110,11 +122,16 @@ def test_loop_kernels_give_the_same_equilibrium_and_only_before_jax_starts(test_
     assert_close("jacobian", np.asarray(child["jacobian"]), jacobian, atol=1e-9)
     # Here JAX's backend runs already: nothing changes, and the caller is told.
     before = os.environ.get("XLA_FLAGS")
+    affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     with pytest.warns(RuntimeWarning, match="already running"):
-        assert cj.enable_loop_kernels() is False
+        assert cj.enable_loop_kernels(one_core=True) is False
     assert os.environ.get("XLA_FLAGS") == before
+    if affinity is not None:
+        assert os.sched_getaffinity(0) == affinity  # nothing pinned either
     with pytest.raises(ValueError, match="byte_threshold"):
         cj.enable_loop_kernels(-1)
+    with pytest.raises(TypeError, match="one_core"):
+        cj.enable_loop_kernels(one_core="yes")
 
 
 def test_the_step_rule_memo_tells_robots_apart():
