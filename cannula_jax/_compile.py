@@ -76,7 +76,7 @@ def enable_loop_kernels(byte_threshold: int = 1_000_000, *, one_core: bool = Fal
     set already). XLA:CPU still hands kernels between threads outside the loops (and inside
     the search over starts); on one core such a hand-off is cheap, where waking a thread on
     another core of a VM costs tens of microseconds. Measured on this project's 2-core VM:
-    the paper case's warm solve takes 0.26--0.28 ms instead of 0.54--0.66 ms with the
+    the paper case's warm solve takes 0.26--0.32 ms instead of 0.58--0.69 ms with the
     kernels alone (see the README's *Speed* section). It is how a
     latency-bound control loop is usually run, and how the C++ codes of the field are
     timed (one core); it halves what `solve_batch` can do (one core for every XLA device),
@@ -154,8 +154,8 @@ def _host_devices(flags: str) -> int:
 
 
 def _pin_to_one_core() -> None:
-    """Pin the calling thread (and the threads it starts from now on: JAX's, when its backend
-    starts) to the last core it may run on."""
+    """Pin every thread of the process (and those started from now on: JAX's, when its
+    backend starts) to the last core the calling thread may run on."""
     import os
     import warnings
 
@@ -178,9 +178,19 @@ def _pin_to_one_core() -> None:
             RuntimeWarning,
             stacklevel=3,
         )
-    os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
-    # XLA sizes its CPU thread pool from NPROC where set: one thread per core here. Measured
-    # (paper case, warm solve, 3 processes each): 0.26-0.28 ms with it, 0.30-0.46 ms without.
+    core = {max(os.sched_getaffinity(0))}
+    # Every thread there is (NumPy's BLAS pool, started at import), then this one, whose
+    # affinity the threads started from now on (JAX's) inherit.
+    tasks = "/proc/self/task"
+    for tid in os.listdir(tasks) if os.path.isdir(tasks) else []:
+        try:
+            os.sched_setaffinity(int(tid), core)
+        except OSError:  # a thread that has just ended
+            pass
+    os.sched_setaffinity(0, core)
+    # XLA sizes its CPU thread pool from NPROC where set: one thread for the one core.
+    # Measured (paper case, warm solve, 3 processes each): 0.26-0.28 ms with it, 0.30-0.46
+    # ms without.
     os.environ.setdefault("NPROC", "1")
 
 
