@@ -14,7 +14,6 @@ robots, so this is float32's accuracy) and whether both call the same equilibria
 """
 
 import argparse
-import os
 import time
 
 
@@ -94,10 +93,9 @@ def main():
     parser.add_argument("--count", type=int, default=10_000)
     parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args()
-    # As `python -m benchmarks` runs them: one XLA host device per core.
-    if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-        flag = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+    from benchmarks.run import one_device_per_core
+
+    one_device_per_core()
     report(run(args.cases, args.count, args.rounds))
 
 

@@ -14,7 +14,6 @@ Reported: the median over rounds of each process's median.
 """
 
 import argparse
-import os
 
 import numpy as np
 
@@ -141,10 +140,9 @@ def main():
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=200)
     args = parser.parse_args()
-    # As `python -m benchmarks` runs them: one XLA host device per core.
-    if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-        flag = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+    from benchmarks.run import one_device_per_core
+
+    one_device_per_core()
     result = run(args.cases, args.rounds, args.repeats)
     report(result)
 

@@ -148,6 +148,14 @@ def main():
     print(f"\nwrote {args.out} and {args.plot}")
 
 
+def one_device_per_core():
+    """As `python -m benchmarks` runs: the host CPU split into one XLA device per core, unless
+    `XLA_FLAGS` already says how many (call before JAX starts)."""
+    if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        flag = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+
+
 def machine() -> dict:
     import jax
 
