@@ -150,7 +150,8 @@ def grid_bending_energy(P, Q, phi0, relative: np.ndarray):
     $a_{ij} = P_{ij}\cos\Delta_{ij} - Q_{ij}\sin\Delta_{ij}$,
     $b_{ij} = P_{ij}\sin\Delta_{ij} + Q_{ij}\cos\Delta_{ij}$: $n$ cosines and sines per
     configuration and a product with constant tables, where evaluating $E_b$ point by point
-    takes $2n$ transcendental functions per point (a third of the start table's time)."""
+    takes $2n$ transcendental functions per point (up to 30 % of the start table's time,
+    measured on four tubes)."""
     n = phi0.shape[0]
     pairs = [(i, j) for i in range(n) for j in range(n) if i != j]
     if not pairs:
