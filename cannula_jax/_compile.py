@@ -108,12 +108,8 @@ def enable_loop_kernels(byte_threshold: int = 1_000_000, *, one_core: bool = Fal
     flags = os.environ.get("XLA_FLAGS", "")
     wanted = f"{LOOP_KERNEL_OPTION}={byte_threshold}"
     # The backend options already given: `--xla_backend_extra_options=k=v,k=v`.
-    given = [
-        option
-        for flag in flags.split()
-        if flag.startswith("--xla_backend_extra_options=")
-        for option in flag.split("=", 1)[1].split(",")
-    ]
+    extra = _flag_values(flags, "xla_backend_extra_options")
+    given = [option for value in extra for option in value.split(",")]
     if xla_bridge.backends_are_initialized():
         warnings.warn(
             "enable_loop_kernels: JAX's backend is already running, and XLA reads XLA_FLAGS "
@@ -123,11 +119,7 @@ def enable_loop_kernels(byte_threshold: int = 1_000_000, *, one_core: bool = Fal
             stacklevel=2,
         )
         return False
-    if any(flag.startswith("--xla_backend_extra_options") for flag in flags.split()):
-        if wanted in given:
-            if one_core:
-                _pin_to_one_core()
-            return True
+    if extra and wanted not in given:
         warnings.warn(
             "enable_loop_kernels: XLA_FLAGS already has --xla_backend_extra_options "
             f"({flags!r}); it is left as it is. Add {wanted} to it yourself.",
@@ -135,22 +127,26 @@ def enable_loop_kernels(byte_threshold: int = 1_000_000, *, one_core: bool = Fal
             stacklevel=2,
         )
         return False
-    os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_extra_options={wanted}".strip()
+    if not extra:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_extra_options={wanted}".strip()
     if one_core:
         _pin_to_one_core()
     return True
 
 
+def _flag_values(flags: str, name: str) -> list[str]:
+    """The values of every `--name=value` in an `XLA_FLAGS` string, in order."""
+    prefix = f"--{name}="
+    return [flag[len(prefix) :] for flag in flags.split() if flag.startswith(prefix)]
+
+
 def _host_devices(flags: str) -> int:
     """The host device count that `XLA_FLAGS` asks for (1 if it does not)."""
-    count = 1
-    for flag in flags.split():
-        if flag.startswith("--xla_force_host_platform_device_count="):
-            try:
-                count = int(flag.split("=", 1)[1])
-            except ValueError:
-                pass
-    return count
+    values = _flag_values(flags, "xla_force_host_platform_device_count")
+    try:
+        return int(values[-1]) if values else 1
+    except ValueError:
+        return 1
 
 
 def _pin_to_one_core() -> None:
