@@ -116,7 +116,7 @@ def _closed_form_coefficients(field, secs):
     return jnp.sum(scale * jnp.cos(angle), axis=0), jnp.sum(scale * jnp.sin(angle), axis=0)
 
 
-def bending_terms(P, Q, phi):
+def bending_terms(P, Q, phi, stored: bool = False):
     r"""$\nabla E_b$, $\nabla^2E_b$ and $E_b$ (up to its constant) at the angles `phi`, a list
     of $n$ arrays of any one shape (every entry its own array, so that many points are
     evaluated elementwise on contiguous vectors):
@@ -125,10 +125,16 @@ def bending_terms(P, Q, phi):
     Q_{ij}\cos(\phi_i - \phi_j),\qquad \frac{\partial^2 E_b}{\partial\phi_i\partial\phi_k}
     = \delta_{ik}\sum_{j\ne i}A_{ij} - (1 - \delta_{ik})A_{ik},$$
 
-    with $A_{ij} = P_{ij}\cos(\phi_i-\phi_j) - Q_{ij}\sin(\phi_i - \phi_j)$."""
+    with $A_{ij} = P_{ij}\cos(\phi_i-\phi_j) - Q_{ij}\sin(\phi_i - \phi_j)$.
+
+    With `stored`, the $2n$ cosines and sines are stored once (`computed_once`): every
+    entry that reads them is fused on its own and would otherwise compute them again."""
     R = range(len(phi))
     c = [jnp.cos(v) for v in phi]
     sn = [jnp.sin(v) for v in phi]
+    if stored:
+        trig = computed_once(jnp.stack(jnp.broadcast_arrays(*c, *sn)))
+        c, sn = [trig[i] for i in R], [trig[len(phi) + i] for i in R]
     # cos and sin of the differences from n cosines and sines.
     cos = [[c[i] * c[j] + sn[i] * sn[j] for j in R] for i in R]
     sin = [[sn[i] * c[j] - c[i] * sn[j] for j in R] for i in R]
@@ -228,7 +234,7 @@ def lumped_minima(field, rotation, P, Q, count: int, iterations: int = 12):
 
     def local(d):
         """Gradient, Hessian (lists of arrays) and value of $E_L$ at the offsets `d`."""
-        gb, Hb, Eb = bending_terms(P, Q, [phi0[i] + d[i] for i in R])
+        gb, Hb, Eb = bending_terms(P, Q, [phi0[i] + d[i] for i in R], stored=True)
         g = [spring[i] * d[i] + gb[i] for i in R]
         H = [[Hb[i][k] + (spring[i] if k == i else 0.0) for k in R] for i in R]
         return g, H, Eb + sum(0.5 * spring[i] * d[i] ** 2 for i in R)
