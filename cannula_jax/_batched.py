@@ -60,7 +60,8 @@ class BatchSolution(eqx.Module):
     - `energy`, `work`: `(batch,)`, J. `residual`: `(batch, n)` (`(batch, n + 2)` with
       loads), the tip conditions, 1/m.
     - `converged`, `result`, `num_steps`, `stable`, `stability_margin`, `multistable`: as
-      in [`Solution`][] (`num_steps` counts the Newton steps of every start tried).
+      in [`Solution`][] (`num_steps` counts the Newton steps of every start tried, not
+      the first start's coarse polish).
     - `start`: `(batch,)` int, which start of the branch choice gave the equilibrium
       (see `_search`).
 
@@ -160,7 +161,10 @@ def _chunk(robot, rotations, translations, loads, guesses, real, integrator, opt
         # Newton from the warm starts only (e.g. every start of a multistart).
         table, primary, slots = guesses[:, None, :], jnp.zeros(N, int), 0
     else:
-        table, primary = jax.vmap(starts)(jnp.arange(N))
+        # In blocks of `lanes` configurations, not all N at once: the start table's
+        # Newton polish (`_guess.coarse_polish`) on (N,)-long arrays runs out of cache
+        # (measured on the helical robot, 1e4 actuations: 159 -> ~60 us per actuation).
+        table, primary = jax.lax.map(starts, jnp.arange(N), batch_size=lanes)
         slots = PRIMARY_STARTS
         if warm:
             table = jnp.concatenate([guesses[:, None, :], table], axis=1)

@@ -38,6 +38,17 @@ minimises the springs' energy exactly ($E_b$ depends on relative angles only); t
 the same lowest minimum as Newton from every point of a finer grid, at an eighth of the
 cost. Where $E_L$ has one minimum (most
 configurations) one Newton solve suffices.
+
+**Coarse polish.** The first start (the lowest minimum's) is then moved by three Newton
+steps of the shooting problem itself on a coarse discretisation, two Tsit5 steps per
+section (`coarse_polish`); it is kept only where those steps stayed finite and the last
+one was below 1e-2 relative, else the rigid guess is. The coarse root lies within about
+1e-4 (paper robot) to 1e-6 (staggered, helical robots) of the fine one, so Newton on the
+fine discretisation then needs one or two steps instead of about four, while a coarse
+step costs a third of a fine one or less. Measured on 10 000 random actuations of each
+benchmark robot: the fine Newton steps per configuration fall from 6.9 / 4.0 / 3.2 to
+5.7 / 1.7 / 1.1 (paper / staggered / helical), every equilibrium the same to 3e-14 m at
+the tip.
 """
 
 import itertools
@@ -47,9 +58,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._compile import computed_once
-from ._integrator import integrate
+from ._integrator import FixedSteps, integrate
 from ._loads import combined_force
-from ._shooting import base_twist, eliminate, smallest_pivot
+from ._shooting import base_twist, eliminate, newton_step, smallest_pivot
 from ._vector_field import State
 
 #: The share of a tube's length beyond s = 0 that its lumped torsion spring counts.
@@ -316,6 +327,39 @@ def retry_shifts(num_tubes: int, dtype) -> np.ndarray:
     return np.asarray(rows, dtype=dtype).reshape(-1, num_tubes)
 
 
+#: The first start is polished by `COARSE_ITERATIONS` Newton steps on `COARSE_STEPS`
+#: Runge--Kutta steps per section.
+COARSE_STEPS = 2
+COARSE_ITERATIONS = 3
+#: The largest relative last step of a coarse polish that is kept.
+COARSE_ACCEPT = 1e-2
+
+
+def coarse_polish(field, rotation, secs, x, active=None):
+    r"""`x` moved by a few Newton steps on a coarse discretisation (`COARSE_STEPS`
+    Tsit5 steps per section), or `x` itself where they did not settle.
+
+    The coarse problem's root lies close to the fine one's (measured: within 1e-4
+    relative on the paper robot, 1e-6 on the staggered and helical robots of the
+    benchmarks), so Newton on the fine discretisation needs about two steps from it
+    instead of four from the rigid guess, while a coarse step costs a third of a fine one
+    or less."""
+    coarse = FixedSteps(steps=COARSE_STEPS)
+    tol = jnp.asarray(1e-12, x.dtype)
+
+    def body(_, carry):
+        y, ok, _ = carry
+        new, _, finite, _, _, delta, _ = newton_step(
+            field, rotation, y, secs, coarse, 1, tol, tol, active, energy=False
+        )
+        last = jnp.max(jnp.abs(delta) / (1.0 + jnp.abs(new)))
+        return jnp.where(finite, new, y), ok & finite, last
+
+    start = (x, jnp.ones((), bool), jnp.full((), jnp.inf, x.dtype))
+    y, ok, last = jax.lax.fori_loop(0, COARSE_ITERATIONS, body, start)
+    return jnp.where(ok & (last < COARSE_ACCEPT), y, x)
+
+
 def start_table(field, rotation, secs, integrator, substeps, count: int, active=None):
     """Every start of the branch choice for one configuration.
 
@@ -332,6 +376,7 @@ def start_table(field, rotation, secs, integrator, substeps, count: int, active=
     if field.loaded:
         moment = jnp.broadcast_to(base_moment_guess(field), (zetas.shape[0], 2))
         zetas = jnp.concatenate([zetas, moment], axis=1)
+    zetas = zetas.at[0].set(coarse_polish(field, rotation, secs, zetas[0], active))
     return zetas, jnp.sum(valid)
 
 

@@ -430,13 +430,16 @@ def total_energy(field: Field, x, end: State):
     return end.energy + transmission, work
 
 
-def newton_step(field, rotation, x, secs, integrator, substeps, rtol, atol, active=None):
+def newton_step(
+    field, rotation, x, secs, integrator, substeps, rtol, atol, active=None, *, energy=True
+):
     """One undamped Newton step from `x`, without derivatives through it.
 
     Returns `(new, small, finite, margin, potential, delta, jacobian)`: the next iterate,
     whether the step was below the tolerance, whether everything stayed finite, the
     stability margin and potential energy (elastic minus the work of the forces) at `x`,
-    the step, and the tip conditions' Jacobian at `x`.
+    the step, and the tip conditions' Jacobian at `x`. Without `energy`, the potential is
+    `None` and the margin is the focal determinant's alone (no boundary form).
     """
     shot = shoot(
         field,
@@ -446,10 +449,10 @@ def newton_step(field, rotation, x, secs, integrator, substeps, rtol, atol, acti
         integrator,
         substeps,
         tangents=True,
-        energy=True,
+        energy=energy,
         # Without loads the boundary form costs nothing extra; with them it would need
         # the frame's tangents on every step of the search (see `shoot`).
-        form=not field.loaded,
+        form=energy and not field.loaded,
         active=active,
         differentiable=False,
     )
@@ -459,5 +462,7 @@ def newton_step(field, rotation, x, secs, integrator, substeps, rtol, atol, acti
     new = x - delta
     finite = jnp.all(jnp.isfinite(new))
     small = jnp.all(jnp.abs(delta) < atol + rtol * jnp.abs(new))
+    if not energy:
+        return new, small, finite, margin, None, delta, jac
     elastic, work = total_energy(field, x, end)
     return new, small, finite, margin, elastic - work, delta, jac

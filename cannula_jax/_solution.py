@@ -75,7 +75,8 @@ class Solution(eqx.Module):
       `(n + 2,)` with loads (the last two: the bending moment at the tip minus the tip
       moment, divided by $\sum E_iI_i$).
     - `converged`: bool. `result`: a [`RESULTS`][] code. `num_steps`: Newton iterations
-      (all starts tried, plus the final polish; see `branch` in [`solve`][]).
+      (all starts tried, plus the final polish; see `branch` in [`solve`][]; the first
+      start's coarse polish in `_guess` is not counted).
     - `stable`: bool, whether the equilibrium is a strict local minimum of the energy
       (the conjugate-point test of `_stability`; False if not converged).
     - `stability_margin`: $\min_\ell \det\partial c(\ell)/\partial x$, positive iff
