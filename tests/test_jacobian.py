@@ -117,12 +117,14 @@ def test_jacobian_is_finite_at_and_near_a_tube_end_passing_a_curvature_transitio
 
 
 def test_failed_solve_gives_a_nan_jacobian_that_is_flagged(test_robot):
-    # One Newton step cannot converge from the rigid guess at this pose.
+    # One Newton step cannot reach a tolerance of 1e-20 (below float64's resolution) from
+    # the start, however good the start (the first one is polished on a coarse grid).
+    hopeless = dict(max_steps=1, rtol=1e-20, atol=1e-20)
     J, sol = cj.tip_jacobian(
         test_robot,
         jnp.array([0.4, -1.3, 2.0]),
         jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION),
-        max_steps=1,
+        **hopeless,
         return_solution=True,
     )
     assert not bool(sol.converged)
@@ -132,7 +134,7 @@ def test_failed_solve_gives_a_nan_jacobian_that_is_flagged(test_robot):
             test_robot,
             jnp.array([0.4, -1.3, 2.0]),
             jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION),
-            max_steps=1,
+            **hopeless,
             throw=True,
         )
 
