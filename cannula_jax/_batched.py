@@ -15,10 +15,14 @@ laid out rather than how much there is (measured in `benchmarks/README.md`):
 
 **Same discrete problem.** The field, the sections, the step rule, the starts, the branch
 choice and the tolerances are those of [`solve`][], so a converged element has the same
-equilibrium to within the Newton tolerance. What differs is the last step: `solve` polishes
-the root with optimistix (for its derivatives) and saves the backbone; here the tip pose
-and energy are read from one pass at the search's root, and (without loads, as in `solve`)
-the stability margin from the search's last Newton step.
+equilibrium to within the Newton tolerance. What differs is the first and the last step.
+Here the first start is polished by Newton on a coarse discretisation before the search
+(`_guess.coarse_polish`: fewer, cheaper steps over many lanes; it could in principle lead
+Newton to another root than the unpolished start, which on 10 000 random actuations of
+each benchmark robot it never did). `solve` polishes the root with optimistix (for its
+derivatives) and saves the backbone; here the tip pose and energy are read from one pass
+at the search's root, and (without loads, as in `solve`) the stability margin from the
+search's last Newton step.
 """
 
 import equinox as eqx
@@ -153,7 +157,9 @@ def _chunk(robot, rotations, translations, loads, guesses, real, integrator, opt
 
     def starts(e):
         field, rotation, sec = problem(e)
-        return start_table(field, rotation, sec, integrator, substeps, PRIMARY_STARTS, active)
+        return start_table(
+            field, rotation, sec, integrator, substeps, PRIMARY_STARTS, active, polish=True
+        )
 
     N = rotations.shape[0]
     warm = guesses is not None

@@ -39,16 +39,20 @@ the same lowest minimum as Newton from every point of a finer grid, at an eighth
 cost. Where $E_L$ has one minimum (most
 configurations) one Newton solve suffices.
 
-**Coarse polish.** The first start (the lowest minimum's) is then moved by three Newton
-steps of the shooting problem itself on a coarse discretisation, two Tsit5 steps per
-section (`coarse_polish`); it is kept only where those steps stayed finite and the last
-one was below 1e-2 relative, else the rigid guess is. The coarse root lies within about
-1e-4 (paper robot) to 1e-6 (staggered, helical robots) of the fine one, so Newton on the
-fine discretisation then needs one or two steps instead of about four, while a coarse
-step costs a third of a fine one or less. Measured on 10 000 random actuations of each
-benchmark robot: the fine Newton steps per configuration fall from 6.9 / 4.0 / 3.2 to
-5.7 / 1.7 / 1.1 (paper / staggered / helical), every equilibrium the same to 3e-14 m at
-the tip.
+**Coarse polish** ([`solve_batch`][] only). There the first start (the lowest minimum's)
+is then moved by three Newton steps of the shooting problem itself on a coarse
+discretisation, two Tsit5 steps per section (`coarse_polish`); it is kept only where those
+steps stayed finite and the last one was below 1e-2 relative, else the rigid guess is.
+The coarse root lies within about 1e-4 (paper robot) to 1e-6 (staggered, helical robots)
+of the fine one, so Newton on the fine discretisation then needs one or two steps instead
+of about four, while a coarse step over many lanes costs a third of a fine one or less.
+Measured on 10 000 random actuations of each benchmark robot: the fine Newton steps per
+configuration fall from 6.9 / 4.0 / 3.2 to 5.7 / 1.7 / 1.1 (paper / staggered / helical),
+and every equilibrium is the one found without the polish (tips within 6e-14 m; and the
+branch choice still returns the lowest-energy stable equilibrium on 2 000 actuations of
+each robot of `benchmarks/branch_policy.py`). A single [`solve`][] does not polish: on one
+lane a coarse step costs nearly as much as a fine one (XLA's per-kernel work dominates),
+and its compilation took about 2 s longer.
 """
 
 import itertools
@@ -360,12 +364,15 @@ def coarse_polish(field, rotation, secs, x, active=None):
     return jnp.where(ok & (last < COARSE_ACCEPT), y, x)
 
 
-def start_table(field, rotation, secs, integrator, substeps, count: int, active=None):
+def start_table(
+    field, rotation, secs, integrator, substeps, count: int, active=None, polish: bool = False
+):
     """Every start of the branch choice for one configuration.
 
     Returns `(table, primary)`: `(count + fallbacks, unknowns)` guesses — the rigid guesses
     at the lumped model's minima (lowest first; `primary` of them are real) and then at the
-    fallback shifts of $\\phi^0$ — with zero moment unknowns when loaded.
+    fallback shifts of $\\phi^0$ — with zero moment unknowns when loaded; with `polish`,
+    the first of them moved by [`coarse_polish`][].
     """
     P, Q = coefficients(field, secs, integrator, substeps, active)
     phi, valid = lumped_minima(field, rotation, P, Q, count)
@@ -376,7 +383,8 @@ def start_table(field, rotation, secs, integrator, substeps, count: int, active=
     if field.loaded:
         moment = jnp.broadcast_to(base_moment_guess(field), (zetas.shape[0], 2))
         zetas = jnp.concatenate([zetas, moment], axis=1)
-    zetas = zetas.at[0].set(coarse_polish(field, rotation, secs, zetas[0], active))
+    if polish:
+        zetas = zetas.at[0].set(coarse_polish(field, rotation, secs, zetas[0], active))
     return zetas, jnp.sum(valid)
 
 

@@ -36,6 +36,34 @@ def test_solve_batch_matches_solve(test_robot, batch):
         assert_close("stability_margin", out.stability_margin[k], one.stability_margin, atol=1e-8)
 
 
+def test_coarse_polish_moves_the_first_start_next_to_the_root(test_robot, batch):
+    # Newton on two Tsit5 steps per section lands within the discretisations' difference of
+    # the fine root (about 1e-6 here), far closer than the rigid guess it starts from.
+    from cannula_jax._guess import coarse_polish, start_table
+    from cannula_jax._integrator import FixedSteps, static_substeps
+    from cannula_jax._solve import PRIMARY_STARTS, prepare
+
+    rotations, translations, out = batch
+    integrator = FixedSteps()
+    substeps = static_substeps(integrator, test_robot)
+
+    @jax.jit
+    @jax.vmap
+    def first_start(rotation, translation):
+        _, _, rotation, field, secs = prepare(test_robot, rotation, translation, None)
+        table, _ = start_table(field, rotation, secs, integrator, substeps, PRIMARY_STARTS)
+        return table[0], coarse_polish(field, rotation, secs, table[0])
+
+    keep = np.array([k for k in range(8) if k != 5 and int(out.start[k]) == 0])
+    rigid, polished = first_start(jnp.asarray(rotations[keep]), jnp.asarray(translations[keep]))
+    root = np.asarray(out.base_twist_rate)[keep]
+    far = np.max(np.abs(np.asarray(rigid) - root) / (1 + np.abs(root)), axis=1)
+    near = np.max(np.abs(np.asarray(polished) - root) / (1 + np.abs(root)), axis=1)
+    assert keep.size >= 4
+    assert np.all(near < 1e-4), near
+    assert np.all(near < 1e-2 * far), (near, far)
+
+
 def test_solve_batch_flags_an_invalid_element(batch):
     _, _, out = batch
     assert not bool(out.converged[5])
