@@ -157,8 +157,12 @@ def test_a_tight_prior_wins_over_the_measurement(robot, truth):
     # A prior of 1 uN about another force: the data's precision (standard deviations of
     # mN) is negligible beside it, so the posterior is the prior. Also starts the
     # iteration away from zero (at the prior mean).
+    # The tolerance is 1e-5, not the default 1e-6: the decrement cannot fall below the
+    # inner solves' tip precision (Newton's 1e-10 1/m leaves about 1e-10 m, 1e-6 in units
+    # of the 1e-4 m noise); it stalled at 1-3e-6 on an AMD EPYC host at XLA's lowest
+    # optimisation level (the tests' setting), on the first step's optimum.
     mean = FORCES[0]
-    est = estimate(robot, truth(FORCES[1]).tip_position, prior=(mean, 1e-6))
+    est = estimate(robot, truth(FORCES[1]).tip_position, prior=(mean, 1e-6), tolerance=1e-5)
     assert bool(est.converged), est.message
     np.testing.assert_allclose(est.tip_force, mean, rtol=0.0, atol=3e-6)
     np.testing.assert_allclose(est.standard_deviation, 1e-6, rtol=1e-4)
