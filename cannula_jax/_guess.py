@@ -357,7 +357,8 @@ def coarse_polish(field, rotation, secs, x, active=None):
             field, rotation, y, secs, coarse, 1, tol, tol, active, energy=False
         )
         last = jnp.max(jnp.abs(delta) / (1.0 + jnp.abs(new)))
-        return jnp.where(finite, new, y), ok & finite, last
+        # A step that is not finite makes the polish void: `x` is returned, not `new`.
+        return new, ok & finite, last
 
     start = (x, jnp.ones((), bool), jnp.full((), jnp.inf, x.dtype))
     y, ok, last = jax.lax.fori_loop(0, COARSE_ITERATIONS, body, start)
