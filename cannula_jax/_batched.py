@@ -25,6 +25,8 @@ at the search's root, and (without loads, as in `solve`) the stability margin fr
 search's last Newton step.
 """
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -134,6 +136,9 @@ def _evaluate(field, rotation, x, secs, integrator, substeps, found, ok, rtol, a
 
 def _chunk(robot, rotations, translations, loads, guesses, real, integrator, options):
     rtol, atol, max_steps, lanes, branch, substeps = options
+    # Every pass below runs over many lanes at once, where storing the Runge--Kutta stages
+    # beats XLA:CPU's recomputing them in each consumer (the same values either way).
+    integrator = dataclasses.replace(integrator, stored_stages=True)
 
     def setup(rotation, translation, load):
         actuation_ok, parameters_ok, rotation, field, secs = prepare(

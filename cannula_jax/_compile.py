@@ -221,7 +221,7 @@ def jit(fun):
 
 
 def computed_once(x):
-    """`x`, stored once where it is computed.
+    """`x` (an array or a pytree of them), stored once where it is computed.
 
     XLA's CPU fusion puts an elementwise producer into every consumer fusion and, inside
     a fusion, recomputes it at every index that is read: a value read at its neighbours
@@ -229,18 +229,23 @@ def computed_once(x):
     time, transcendental functions and all. `optimization_barrier` does not stop this on
     CPU (the barrier is expanded away before fusion), but a loop boundary does: `x` leaves
     through a one-trip `while_loop`, whose trip count XLA cannot fold (it starts from a
-    runtime value: one trip, or none where `x` starts with NaN, which then gives NaN).
-    Under `vmap` it is one loop for the whole batch. Measured on the start table of
-    `_guess` (its two uses in `lumped_minima`, with the picks by argmin; 2 000 actuations
-    vmapped, one core): 71 -> 42 us per actuation (paper robot), 255 -> 93 us (four tubes).
+    runtime value: one trip, or none where the first leaf starts with NaN, which then
+    gives NaN everywhere). A pytree goes through one loop. Under `vmap` it is one loop for
+    the whole batch. Measured on the start table of `_guess` (its two uses in
+    `lumped_minima`, with the picks by argmin; 2 000 actuations vmapped, one core): 71 -> 42
+    us per actuation (paper robot), 255 -> 93 us (four tubes). Each loop is a few more
+    kernels to launch, so it pays where the stored values are wide (many lanes), not on one.
     """
     import jax
     import jax.numpy as jnp
 
-    start = jnp.isnan(jnp.ravel(x)[0]).astype(jnp.int32)
+    leaves, treedef = jax.tree.flatten(x)
+    start = jnp.isnan(jnp.ravel(leaves[0])[0]).astype(jnp.int32)
 
     def body(carry):
         trips, _ = carry
-        return trips + 1, x
+        return trips + 1, leaves
 
-    return jax.lax.while_loop(lambda c: c[0] < 1, body, (start, jnp.full_like(x, jnp.nan)))[1]
+    empty = [jnp.full_like(leaf, jnp.nan) for leaf in leaves]
+    out = jax.lax.while_loop(lambda c: c[0] < 1, body, (start, empty))[1]
+    return jax.tree.unflatten(treedef, out)

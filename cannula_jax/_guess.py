@@ -55,6 +55,7 @@ lane a coarse step costs nearly as much as a fine one (XLA's per-kernel work dom
 and its compilation took about 2 s longer.
 """
 
+import dataclasses
 import itertools
 
 import jax
@@ -339,7 +340,7 @@ COARSE_ITERATIONS = 3
 COARSE_ACCEPT = 1e-2
 
 
-def coarse_polish(field, rotation, secs, x, active=None):
+def coarse_polish(field, rotation, secs, x, integrator, active=None):
     r"""`x` moved by a few Newton steps on a coarse discretisation (`COARSE_STEPS`
     Tsit5 steps per section), or `x` itself where they did not settle.
 
@@ -347,8 +348,12 @@ def coarse_polish(field, rotation, secs, x, active=None):
     relative on the paper robot, 1e-6 on the staggered and helical robots of the
     benchmarks), so Newton on the fine discretisation needs about two steps from it
     instead of four from the rigid guess, while a coarse step costs a third of a fine one
-    or less."""
-    coarse = FixedSteps(steps=COARSE_STEPS)
+    or less. The coarse steps are those of `integrator` where it is a [`FixedSteps`][] (its
+    solver and `stored_stages`), with `steps=COARSE_STEPS`; Tsit5 otherwise."""
+    if isinstance(integrator, FixedSteps):
+        coarse = dataclasses.replace(integrator, steps=COARSE_STEPS)
+    else:
+        coarse = FixedSteps(steps=COARSE_STEPS)
     tol = jnp.asarray(1e-12, x.dtype)
 
     def body(_, carry):
@@ -385,7 +390,7 @@ def start_table(
         moment = jnp.broadcast_to(base_moment_guess(field), (zetas.shape[0], 2))
         zetas = jnp.concatenate([zetas, moment], axis=1)
     if polish:
-        zetas = zetas.at[0].set(coarse_polish(field, rotation, secs, zetas[0], active))
+        zetas = zetas.at[0].set(coarse_polish(field, rotation, secs, zetas[0], integrator, active))
     return zetas, jnp.sum(valid)
 
 

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
 
+from ._compile import computed_once
 from ._custom_types import PyTree
 
 #: Saved points per section of the default rule, and its largest step count per section.
@@ -127,10 +128,17 @@ class FixedSteps(AbstractIntegrator):
       they are concrete or traced, so `jit`/`grad`/`vmap` over robots see the same
       discretisation as a plain call. It keeps the tip within 1 micrometre of the tight
       reference on 100--250 mm robots (see the README).
+    - `stored_stages`: store each stage's derivative once where it is computed (a loop
+      boundary, `_compile.computed_once`) instead of leaving XLA:CPU to fuse its producer
+      into every stage that reads it, which recomputes it there. The values are the same.
+      It pays when each value is wide: [`solve_batch`][] turns it on for its lanes
+      (measured in `benchmarks/README.md`); on a single solve the extra kernels cost more
+      than the recomputation (default False).
     """
 
     solver: diffrax.AbstractERK = diffrax.Tsit5()
     steps: int | None = eqx.field(static=True, default=None)
+    stored_stages: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         if not isinstance(self.solver, diffrax.AbstractERK):
@@ -187,7 +195,8 @@ class FixedSteps(AbstractIntegrator):
             ks = []
             for stage in range(num_stages):
                 y_stage = y if stage == 0 else _axpy(y, h, ks, a_lower[stage - 1])
-                ks.append(f(t + c[stage] * h, y_stage))
+                k = f(t + c[stage] * h, y_stage)
+                ks.append(computed_once(k) if self.stored_stages else k)
             return _axpy(y, h, ks, b[:num_stages])
 
         def interval(carry, j):

@@ -144,6 +144,28 @@ def test_the_step_rule_memo_tells_robots_apart():
         assert static_substeps(rule, robot) == expected
 
 
+def test_stored_stages_change_nothing_but_the_layout():
+    # y'' = -y on [0, 1] from (1, 0): (cos 1, -sin 1). Storing the stages once (a loop
+    # boundary) must give the same steps as the fused ones, under vmap and jvp too.
+    def end(integrator, y0):
+        field = lambda s, y: (y[1], -y[0])  # noqa: E731
+        y1, _, _ = integrator.integrate_section(field, y0, 0.0, 1.0, False, 1, False)
+        return jnp.stack(y1)
+
+    y0 = (jnp.float64(1.0), jnp.float64(0.0))
+    fused, stored = cj.FixedSteps(steps=6), cj.FixedSteps(steps=6, stored_stages=True)
+    want = np.array([np.cos(1.0), -np.sin(1.0)])
+    assert_close("fused", jax.jit(end, static_argnums=0)(fused, y0), want, atol=1e-8)
+    assert_close(
+        "stored", jax.jit(end, static_argnums=0)(stored, y0), end(fused, y0), atol=1e-15
+    )
+    lanes = (jnp.linspace(0.5, 1.5, 4), jnp.zeros(4))
+    many = jax.vmap(lambda a, b: end(stored, (a, b)))(*lanes)
+    assert_close("vmap", many, jnp.outer(lanes[0], want), atol=2e-8)
+    _, tangent = jax.jvp(lambda a: end(stored, (a, jnp.float64(0.0))), (1.0,), (1.0,))
+    assert_close("jvp", tangent, end(fused, y0), atol=1e-15)
+
+
 @pytest.mark.slow  # duplicated by a faster test; run with -m slow
 def test_vmap_over_robots_of_the_same_structure():
     make = lambda k: cj.Robot(

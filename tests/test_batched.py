@@ -52,7 +52,7 @@ def test_coarse_polish_moves_the_first_start_next_to_the_root(test_robot, batch)
     def first_start(rotation, translation):
         _, _, rotation, field, secs = prepare(test_robot, rotation, translation, None)
         table, _ = start_table(field, rotation, secs, integrator, substeps, PRIMARY_STARTS)
-        return table[0], coarse_polish(field, rotation, secs, table[0])
+        return table[0], coarse_polish(field, rotation, secs, table[0], integrator)
 
     keep = np.array([k for k in range(8) if k != 5 and int(out.start[k]) == 0])
     rigid, polished = first_start(jnp.asarray(rotations[keep]), jnp.asarray(translations[keep]))

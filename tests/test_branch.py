@@ -148,6 +148,12 @@ def test_computed_once_is_the_identity_under_jit_vmap_and_jvp():
     _, tangent = jax.jvp(f, (x,), (jnp.ones_like(x),))
     assert_close("jvp", tangent, 2.0 * np.cos(np.asarray(x)), atol=1e-15)
     assert np.all(np.isnan(np.asarray(computed_once(jnp.array([np.nan, 1.0])))))
+    # A pytree goes through as a whole, leaves and structure unchanged.
+    tree = {"a": x, "b": (2.0 * x[:3], jnp.float64(3.0))}
+    out = jax.jit(computed_once)(tree)
+    assert jax.tree.structure(out) == jax.tree.structure(tree)
+    for got, want in zip(jax.tree.leaves(out), jax.tree.leaves(tree)):
+        assert_close("tree leaf", got, want, atol=0.0)
 
 
 def test_grid_energies_from_tables_equal_the_energy_point_by_point():
