@@ -10,7 +10,8 @@ policy, `branch`:
 - `"stable"` (default): with a warm start, Newton from it; if that equilibrium is stable it
   is kept (continuation along a path). Otherwise, and from scratch, every primary start is
   run and the stable equilibrium of **lowest potential energy** among them is kept; if none
-  is stable, the fallbacks are tried in order until one is. `multistable` says that another
+  is stable, the fallbacks are tried in order until one is. The primary starts after the
+  first get at most `SECONDARY_MAX_STEPS` Newton steps each (the others `max_steps`). `multistable` says that another
   stable equilibrium, distinct from the one kept, was seen.
 - `"nearest"`: Newton from the first start only (the warm start, or the lumped model's
   lowest minimum).
@@ -47,6 +48,16 @@ TAIL_FACTOR = 8
 #: first alone accept a step of 1 1/m.
 _PREDICT_BELOW = 1e4
 _PREDICT_BELOW_RELATIVE = 1e-6
+
+#: Newton steps allowed to a primary start after the first (the other lumped minima) before
+#: it is given up. Such a start probes for another branch: where its minimum lies in the
+#: basin of a root, Newton converges within a few steps; where it does not (the lumped model
+#: has more minima than the rod), Newton wanders for tens of steps and, if it converges at
+#: all, mostly ends on a root already found. Measured on 2 000 random actuations each:
+#: every distinct root reached from a second start took <= 10 steps (paper robot) and
+#: <= 7 (staggered test robot), while the second starts of the paper robot took 18.4 steps
+#: on average under the full budget.
+SECONDARY_MAX_STEPS = 12
 
 #: The relative step below which an intermediate load step of the continuation hands over
 #: to the next.
@@ -192,7 +203,11 @@ def lanes(
         # it goes on to the next from where it is once its step is small, not converged.
         close = jnp.all(jnp.abs(delta) < LOAD_STEP_TOLERANCE * (1.0 + jnp.abs(new)), axis=1)
         next_load = busy & (converged | close & finite) & continued & (t < continuation - 1)
-        job_end = busy & ~next_load & (converged | ~finite | (it >= max_steps))
+        # A further primary start (not the first, not a continued or fallback one) has a
+        # smaller budget: see SECONDARY_MAX_STEPS.
+        secondary = (j > W) & (j < first_continued)
+        budget = jnp.where(secondary, min(max_steps, SECONDARY_MAX_STEPS), max_steps)
+        job_end = busy & ~next_load & (converged | ~finite | (it >= budget))
         got = job_end & converged
         stable = got & (margin > 0)
         scale = 1.0 + jnp.maximum(

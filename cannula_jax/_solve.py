@@ -459,7 +459,8 @@ def solve(
     - `integrator`: [`FixedSteps`][] (default) or [`Adaptive`][].
     - `rtol`, `atol`: Newton tolerances on the unknowns (1/m); default 1e-10 in float64 and
       1e-4 in float32.
-    - `max_steps`: Newton iteration cap per start.
+    - `max_steps`: Newton iteration cap per start (the lumped model's further minima, tried
+      after the first, get at most 12 steps: `_search.SECONDARY_MAX_STEPS`).
     - `throw`: raise [`ConvergenceError`][] if no equilibrium is found (and `ValueError`
       for an invalid actuation given outside `jit`). Use `throw=False` under `vmap` and
       read `converged` and `result` per element.
