@@ -11,8 +11,8 @@ policy, `branch`:
   is kept (continuation along a path). Otherwise, and from scratch, every primary start is
   run and the stable equilibrium of **lowest potential energy** among them is kept; if none
   is stable, the fallbacks are tried in order until one is. The primary starts after the
-  first get at most `SECONDARY_MAX_STEPS` Newton steps each (the others `max_steps`). `multistable` says that another
-  stable equilibrium, distinct from the one kept, was seen.
+  first get at most `SECONDARY_MAX_STEPS` Newton steps each (the others `max_steps`).
+  `multistable` says that another stable equilibrium, distinct from the one kept, was seen.
 - `"nearest"`: Newton from the first start only (the warm start, or the lumped model's
   lowest minimum).
 

@@ -156,9 +156,7 @@ def test_stored_stages_change_nothing_but_the_layout():
     fused, stored = cj.FixedSteps(steps=6), cj.FixedSteps(steps=6, stored_stages=True)
     want = np.array([np.cos(1.0), -np.sin(1.0)])
     assert_close("fused", jax.jit(end, static_argnums=0)(fused, y0), want, atol=1e-8)
-    assert_close(
-        "stored", jax.jit(end, static_argnums=0)(stored, y0), end(fused, y0), atol=1e-15
-    )
+    assert_close("stored", jax.jit(end, static_argnums=0)(stored, y0), end(fused, y0), atol=1e-15)
     lanes = (jnp.linspace(0.5, 1.5, 4), jnp.zeros(4))
     many = jax.vmap(lambda a, b: end(stored, (a, b)))(*lanes)
     assert_close("vmap", many, jnp.outer(lanes[0], want), atol=2e-8)
