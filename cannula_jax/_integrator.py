@@ -16,7 +16,9 @@ traced or not (inside `jit`/`grad` over the robot it gives exactly what it gives
 so a fit and the forward runs of its result are the same discrete problem: each section
 has `points` saved points (6) and `substeps` steps between consecutive ones, with
 `points * substeps` $\ge \max(6, \lceil 2.5\,\Theta\rceil)$ and $\Theta$ the largest total
-precurvature angle $\int|\kappa_i|\,d\sigma$ of any tube.
+precurvature angle $\int|\kappa_i|\,d\sigma$ of any tube. With `per_section` (opt-in)
+each section then takes only the steps its own bending angle needs, at most those
+`points * substeps`; the points stay where they are.
 """
 
 import abc
@@ -35,6 +37,10 @@ from ._custom_types import PyTree
 #: Saved points per section of the default rule, and its largest step count per section.
 _POINTS = 6
 _MAX_STEPS = 66
+#: The per-section rule (`FixedSteps(per_section=True)`): steps per radian of the section's
+#: largest bending angle, and the fewest steps on any section.
+SECTION_STEPS_PER_RADIAN = 3.2
+SECTION_MIN_STEPS = 2
 
 
 class AbstractIntegrator(eqx.Module):
@@ -53,8 +59,10 @@ class AbstractIntegrator(eqx.Module):
         observe: Callable | None = None,
         acc: PyTree = None,
         saved: Callable | None = None,
+        steps=None,
     ) -> tuple[PyTree, PyTree | None, PyTree]:
-        """Integrate `field(s, y)` from `s = lower` to `upper`.
+        """Integrate `field(s, y)` from `s = lower` to `upper` (in `steps` steps where the
+        integrator's `section_steps` gives a count).
 
         Returns the state at `upper`, if `save` the part `saved(y)` of the states at
         `points_per_section` equally spaced arc lengths after `lower` (the last one being
@@ -71,6 +79,12 @@ class AbstractIntegrator(eqx.Module):
         """Steps between consecutive saved points (1 unless the integrator says more)."""
         del robot
         return 1
+
+    def section_steps(self, section, substeps):
+        """Steps across `section` (a traced count), or `None` for `points_per_section *
+        substeps` on every section."""
+        del section, substeps
+        return None
 
 
 def _scaled(field, lower, upper):
@@ -128,6 +142,17 @@ class FixedSteps(AbstractIntegrator):
       they are concrete or traced, so `jit`/`grad`/`vmap` over robots see the same
       discretisation as a plain call. It keeps the tip within 1 micrometre of the tight
       reference on 100--250 mm robots (see the README).
+    - `per_section`: with the rule, give each section only the steps its own bending needs
+      (default False, opt-in: the rule does not yet count the bending that loads cause):
+      $n_k = \min(6m, \max(2, \lceil 3.2\,\theta_k\rceil))$ steps across section $k$,
+      where $\theta_k = \ell_k \max_i(|\kappa_i| + |\tau_i|)$ over the tubes present on
+      it (length $\ell_k$, precurvature $\kappa_i$ and torsion $\tau_i$, the largest of
+      five samples for a varying shape). A section where the tubes are straight gets
+      2 steps, a tube's whole quarter-circle arc 6. The count depends on the actuation
+      (the translations move the cuts), so the loops are of dynamic length; the saved
+      points stay 6 per section (a point between step ends is reached by one extra step
+      off the trajectory) and the stability test observes every step's end. False (the
+      default) gives every section $6m$ steps.
     - `stored_stages`: store each stage's derivative once where it is computed (a loop
       boundary, `_compile.computed_once`) instead of leaving XLA:CPU to fuse its producer
       into every stage that reads it, which recomputes it there. The values are the same.
@@ -139,6 +164,7 @@ class FixedSteps(AbstractIntegrator):
     solver: diffrax.AbstractERK = diffrax.Tsit5()
     steps: int | None = eqx.field(static=True, default=None)
     stored_stages: bool = eqx.field(static=True, default=False)
+    per_section: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         if not isinstance(self.solver, diffrax.AbstractERK):
@@ -163,6 +189,16 @@ class FixedSteps(AbstractIntegrator):
         steps = jnp.clip(jnp.ceil(2.5 * total_bending_angle(robot)), _POINTS, _MAX_STEPS)
         return jnp.ceil(steps / _POINTS).astype(jnp.int32)
 
+    def section_steps(self, section, substeps):
+        if self.steps is not None or not self.per_section:
+            return None
+        # The section's own bending angle: every tube present, curvature and torsion.
+        length = section.upper - section.lower
+        rate = jnp.max(section.present * section.rate)
+        steps = jnp.ceil(SECTION_STEPS_PER_RADIAN * length * rate)
+        cap = self.points_per_section * jnp.asarray(substeps, steps.dtype)
+        return jnp.clip(steps, SECTION_MIN_STEPS, cap).astype(jnp.int32)
+
     def integrate_section(
         self,
         field,
@@ -175,6 +211,7 @@ class FixedSteps(AbstractIntegrator):
         observe=None,
         acc=None,
         saved=None,
+        steps=None,
     ):
         tableau = self.solver.tableau
         c = np.concatenate([[0.0], np.asarray(tableau.c)])
@@ -188,16 +225,21 @@ class FixedSteps(AbstractIntegrator):
         f = _scaled(field, lower, upper)
         points = self.points_per_section
         dtype = jnp.result_type(lower)
-        h = 1.0 / (points * jnp.asarray(substeps, dtype))
         keep = (lambda y: y) if saved is None else saved
 
-        def step(t, y):
+        def step(t, y, h):
             ks = []
             for stage in range(num_stages):
                 y_stage = y if stage == 0 else _axpy(y, h, ks, a_lower[stage - 1])
                 k = f(t + c[stage] * h, y_stage)
                 ks.append(computed_once(k) if self.stored_stages else k)
             return _axpy(y, h, ks, b[:num_stages])
+
+        if steps is not None:
+            return self._section_points(
+                step, y0, steps, substeps, save, differentiable, observe, acc, keep, dtype
+            )
+        h = 1.0 / (points * jnp.asarray(substeps, dtype))
 
         def interval(carry, j):
             y, acc = carry
@@ -206,24 +248,72 @@ class FixedSteps(AbstractIntegrator):
                 # Known when tracing (a concrete robot): a loop of static length, which
                 # every autodiff mode goes through.
                 if substeps == 1:
-                    y = step(start, y)
+                    y = step(start, y, h)
                 else:
-                    y = jax.lax.fori_loop(0, substeps, lambda k, y: step(start + k * h, y), y)
+                    y = jax.lax.fori_loop(0, substeps, lambda k, y: step(start + k * h, y, h), y)
             elif differentiable:
                 # Reverse-mode autodiff needs a loop of static length: skip the surplus.
                 def sub(y, k):
-                    y = jax.lax.cond(k < substeps, lambda y: step(start + k * h, y), lambda y: y, y)
+                    y = jax.lax.cond(
+                        k < substeps, lambda y: step(start + k * h, y, h), lambda y: y, y
+                    )
                     return y, None
 
                 y, _ = jax.lax.scan(sub, y, jnp.arange(self.max_substeps, dtype=dtype))
             else:
-                y = jax.lax.fori_loop(0, substeps, lambda k, y: step(start + k * h, y), y)
+                y = jax.lax.fori_loop(0, substeps, lambda k, y: step(start + k * h, y, h), y)
             # Observed and saved inside the loop: nothing but what is asked for is stacked.
             if observe is not None:
                 acc = observe(y, acc)
             return (y, acc), (keep(y) if save else None)
 
         (y1, acc), ys = jax.lax.scan(interval, (y0, acc), jnp.arange(points, dtype=dtype))
+        return y1, ys, acc
+
+    def _section_points(
+        self, step, y0, steps, substeps, save, differentiable, observe, acc, keep, dtype
+    ):
+        r"""`steps` equal steps across the section (a traced count $n$, at most
+        `points * substeps`), observed after every step. The saved points are where they
+        are without a count, at $t_j = j/P$: point $j$ follows step $k_j = \lfloor
+        jn/P\rfloor$, and where it lies between step ends it is reached by one more step
+        of length $t_j - k_j/n$ off the trajectory (the backbone has the accuracy of the
+        steps, and the trajectory is the same as without saving)."""
+        points = self.points_per_section
+        n = jnp.asarray(steps, jnp.int32)
+        h = 1.0 / n.astype(dtype)
+        per_point = substeps if isinstance(substeps, int) else self.max_substeps
+
+        def advance(k, carry):
+            y, acc = carry
+            y = step(k.astype(dtype) * h, y, h)
+            return y, (acc if observe is None else observe(y, acc))
+
+        def run(first, last, most, carry):
+            if not differentiable:
+                return jax.lax.fori_loop(first, last, advance, carry)
+
+            # Reverse-mode autodiff needs a loop of static length: skip the surplus.
+            def sub(carry, k):
+                k = first + k
+                skip = lambda _, carry: carry  # noqa: E731
+                return jax.lax.cond(k < last, advance, skip, k, carry), None
+
+            return jax.lax.scan(sub, carry, jnp.arange(most, dtype=jnp.int32))[0]
+
+        if not save:
+            y1, acc = run(jnp.zeros((), jnp.int32), n, points * per_point, (y0, acc))
+            return y1, None, acc
+
+        def interval(carry, j):
+            last = ((j + 1) * n) // points
+            y, acc = run((j * n) // points, last, per_point, carry)
+            reached = last.astype(dtype) * h
+            rest = (j + 1).astype(dtype) / points - reached
+            point = jax.lax.cond(rest > 0, lambda y: step(reached, y, rest), lambda y: y, y)
+            return (y, acc), keep(point)
+
+        (y1, acc), ys = jax.lax.scan(interval, (y0, acc), jnp.arange(points, dtype=jnp.int32))
         return y1, ys, acc
 
 
@@ -266,8 +356,9 @@ class Adaptive(AbstractIntegrator):
         observe=None,
         acc=None,
         saved=None,
+        steps=None,
     ):
-        del substeps, differentiable
+        del substeps, differentiable, steps
         f = _scaled(field, lower, upper)
         dtype = jnp.result_type(lower)
         at_points = save or observe is not None
@@ -340,6 +431,7 @@ def integrate(
         f = lambda s, y: field(s, y, section)  # noqa: E731
 
         def run(y, acc):
+            steps = integrator.section_steps(section, substeps)
             return integrator.integrate_section(
                 f,
                 y,
@@ -351,6 +443,7 @@ def integrate(
                 observe=observe,
                 acc=acc,
                 saved=saved,
+                steps=steps,
             )
 
         def skip(y, acc):

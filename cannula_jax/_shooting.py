@@ -64,17 +64,27 @@ def stacked_sections(robot: Robot, translation) -> SectionData:
     stacked along a leading axis (what `integrate` scans over)."""
     cut = sections(robot, translation)
     middle = 0.5 * (cut.lower + cut.upper)
-    kappa, tau = [], []
+    kappa, tau, rate = [], [], []
     for i, tube in enumerate(robot.tubes):
-        k, t = jax.vmap(tube.precurvature)(middle - translation[i])
+        prec = tube.precurvature
+        k, t = jax.vmap(prec)(middle - translation[i])
         kappa.append(jnp.asarray(k, cut.lower.dtype))
         tau.append(jnp.asarray(t, cut.lower.dtype))
+        if prec.is_piecewise_constant:
+            rate.append(jnp.abs(kappa[-1]) + jnp.abs(tau[-1]))
+        else:
+            # A varying shape: the largest of five samples across each section.
+            span = (cut.upper - cut.lower)[:, None]
+            where = cut.lower[:, None] + jnp.linspace(0.0, 1.0, 5) * span
+            ks, ts = jax.vmap(jax.vmap(prec))(where - translation[i])
+            rate.append(jnp.max(jnp.abs(ks) + jnp.abs(ts), axis=1).astype(cut.lower.dtype))
     return SectionData(
         lower=cut.lower,
         upper=cut.upper,
         present=cut.present.astype(cut.lower.dtype),
         kappa=jnp.stack(kappa, axis=-1),
         tau=jnp.stack(tau, axis=-1),
+        rate=jnp.stack(rate, axis=-1),
     )
 
 

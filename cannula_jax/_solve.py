@@ -1,5 +1,6 @@
 """The public entry point: `solve`."""
 
+import dataclasses
 import warnings
 
 import equinox as eqx
@@ -347,13 +348,16 @@ def _error_estimate(field, rotation, x, secs, integrator, substeps, tip, jacobia
     field, rotation, x, secs, tip, jacobian = jax.lax.stop_gradient(
         (field, rotation, x, secs, tip, jacobian)
     )
+    # The finer discretisation is uniform: twice the largest step count of any section, so
+    # at least twice the steps on each (a per-section rule allocates fewer to some).
     if isinstance(substeps, int):
         # Twice the steps as twice the points of one step each (nothing is saved here):
         # a loop of substeps inside each interval would copy the whole state per step.
         steps = 2 * integrator.points_per_section * substeps
         fine, fine_substeps = FixedSteps(integrator.solver, steps=steps), 1
     else:
-        fine, fine_substeps = integrator, 2 * substeps
+        fine = dataclasses.replace(integrator, per_section=False)
+        fine_substeps = 2 * substeps
 
     # Inverted once, out of the loop, and applied elementwise in it: a LAPACK call (or a
     # `dot`) in the loop would keep XLA:CPU from compiling the loop as one kernel.

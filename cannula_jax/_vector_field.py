@@ -67,15 +67,17 @@ from ._robot import Robot, tip_arc_lengths
 
 
 class SectionData(eqx.Module):
-    """What is fixed on one section of the backbone: its ends, which tubes are present
-    (1.0 or 0.0), and each tube's precurvature at the section's middle (used by
-    piecewise-constant shapes)."""
+    r"""What is fixed on one section of the backbone: its ends, which tubes are present
+    (1.0 or 0.0), each tube's precurvature at the section's middle (used by
+    piecewise-constant shapes), and the largest $|\kappa_i| + |\tau_i|$ of each tube on
+    it, 1/m (the step rule's `FixedSteps(per_section=True)`)."""
 
     lower: Scalar
     upper: Scalar
     present: TubeVector
     kappa: TubeVector
     tau: TubeVector
+    rate: TubeVector
 
 
 class State(eqx.Module):
