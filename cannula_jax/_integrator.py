@@ -16,7 +16,7 @@ traced or not (inside `jit`/`grad` over the robot it gives exactly what it gives
 so a fit and the forward runs of its result are the same discrete problem: each section
 has `points` saved points (6) and `substeps` steps between consecutive ones, with
 `points * substeps` $\ge \max(6, \lceil 2.5\,\Theta\rceil)$ and $\Theta$ the largest total
-precurvature angle $\int|\kappa_i|\,d\sigma$ of any tube. With `per_section` (opt-in)
+precurvature angle $\int|\kappa_i|\,d\sigma$ of any tube. By default (`per_section`)
 each section then takes only the steps its own bending angle needs, at most those
 `points * substeps`; the points stay where they are.
 """
@@ -37,9 +37,9 @@ from ._custom_types import PyTree
 #: Saved points per section of the default rule, and its largest step count per section.
 _POINTS = 6
 _MAX_STEPS = 66
-#: The per-section rule (`FixedSteps(per_section=True)`): steps per radian of the section's
-#: largest bending angle, and the fewest steps on any section.
-SECTION_STEPS_PER_RADIAN = 3.2
+#: The per-section rule (`FixedSteps(per_section=True)`, the default): steps per radian of
+#: the section's largest bending angle, and the fewest steps on any section.
+SECTION_STEPS_PER_RADIAN = 4.0
 SECTION_MIN_STEPS = 2
 
 
@@ -143,16 +143,19 @@ class FixedSteps(AbstractIntegrator):
       discretisation as a plain call. It keeps the tip within 1 micrometre of the tight
       reference on 100--250 mm robots (see the README).
     - `per_section`: with the rule, give each section only the steps its own bending needs
-      (default False, opt-in: the rule does not yet count the bending that loads cause):
-      $n_k = \min(6m, \max(2, \lceil 3.2\,\theta_k\rceil))$ steps across section $k$,
-      where $\theta_k = \ell_k \max_i(|\kappa_i| + |\tau_i|)$ over the tubes present on
-      it (length $\ell_k$, precurvature $\kappa_i$ and torsion $\tau_i$, the largest of
-      five samples for a varying shape). A section where the tubes are straight gets
-      2 steps, a tube's whole quarter-circle arc 6. The count depends on the actuation
-      (the translations move the cuts), so the loops are of dynamic length; the saved
-      points stay 6 per section (a point between step ends is reached by one extra step
-      off the trajectory) and the stability test observes every step's end. False (the
-      default) gives every section $6m$ steps.
+      (default True): $\nu_k = \min(6m, \max(2, 4\,\theta_k))$ steps across section
+      $k$, where $\theta_k = \ell_k \max_i r_i$ over the tubes present on it (length
+      $\ell_k$; $r_i$ is $|\kappa_i| + |\tau_i|$, the largest of five samples for a varying
+      shape, plus with loads the curvature they can add and the Jacobi fields' wavenumber
+      $\sqrt{N/\sum E_iI_i}$, see `_shooting.stacked_sections`). $\nu_k$ is real:
+      $\lceil\nu_k\rceil$ steps, all of length $1/\nu_k$ but a shorter last one, so the
+      discretisation moves continuously with the actuation (the translations move the
+      cuts) and the tip has no jumps. A straight, unloaded section gets 2 steps. The loops
+      are of dynamic length (masked to the cap where reverse-mode autodiff must go
+      through); the saved points stay 6 per section (a point between step ends is reached
+      by one extra step off the trajectory) and the stability test observes every step's
+      end. A tube's whole quarter-circle arc reaches the cap (6 equal steps, as before).
+      False gives every section $6m$ steps (the rule before 2026-12-17).
     - `stored_stages`: store each stage's derivative once where it is computed (a loop
       boundary, `_compile.computed_once`) instead of leaving XLA:CPU to fuse its producer
       into every stage that reads it, which recomputes it there. The values are the same.
@@ -164,7 +167,7 @@ class FixedSteps(AbstractIntegrator):
     solver: diffrax.AbstractERK = diffrax.Tsit5()
     steps: int | None = eqx.field(static=True, default=None)
     stored_stages: bool = eqx.field(static=True, default=False)
-    per_section: bool = eqx.field(static=True, default=False)
+    per_section: bool = eqx.field(static=True, default=True)
 
     def __check_init__(self):
         if not isinstance(self.solver, diffrax.AbstractERK):
@@ -192,12 +195,13 @@ class FixedSteps(AbstractIntegrator):
     def section_steps(self, section, substeps):
         if self.steps is not None or not self.per_section:
             return None
-        # The section's own bending angle: every tube present, curvature and torsion.
+        # The section's own bending angle: every tube present, curvature and torsion. A
+        # real number of steps (the last one shorter), so the discretisation, and with it
+        # the tip, moves continuously with the cuts instead of jumping where a count would.
         length = section.upper - section.lower
         rate = jnp.max(section.present * section.rate)
-        steps = jnp.ceil(SECTION_STEPS_PER_RADIAN * length * rate)
-        cap = self.points_per_section * jnp.asarray(substeps, steps.dtype)
-        return jnp.clip(steps, SECTION_MIN_STEPS, cap).astype(jnp.int32)
+        cap = self.points_per_section * jnp.asarray(substeps, length.dtype)
+        return jnp.clip(SECTION_STEPS_PER_RADIAN * length * rate, SECTION_MIN_STEPS, cap)
 
     def integrate_section(
         self,
@@ -273,20 +277,24 @@ class FixedSteps(AbstractIntegrator):
     def _section_points(
         self, step, y0, steps, substeps, save, differentiable, observe, acc, keep, dtype
     ):
-        r"""`steps` equal steps across the section (a traced count $n$, at most
-        `points * substeps`), observed after every step. The saved points are where they
-        are without a count, at $t_j = j/P$: point $j$ follows step $k_j = \lfloor
-        jn/P\rfloor$, and where it lies between step ends it is reached by one more step
-        of length $t_j - k_j/n$ off the trajectory (the backbone has the accuracy of the
-        steps, and the trajectory is the same as without saving)."""
+        r"""$\nu$ steps across the section, $\nu$ real (traced; at most `points *
+        substeps`): $n = \lceil\nu\rceil$ steps, all of length $1/\nu$ but the last,
+        $1 - (n - 1)/\nu$. At an integer $\nu$ that is $\nu$ equal steps, and the steps
+        change continuously with $\nu$ (a step of zero length appears where $\nu$ passes
+        an integer). The state is observed after every step. The saved points are where
+        they are without a count, at $t_j = j/P$, each reached from the last step end
+        before it by one more step off the trajectory (of zero length where they
+        coincide), so saving changes neither the trajectory nor the tip."""
         points = self.points_per_section
-        n = jnp.asarray(steps, jnp.int32)
-        h = 1.0 / n.astype(dtype)
+        nu = jnp.asarray(steps, dtype)
+        n = jnp.ceil(nu).astype(jnp.int32)
+        h = 1.0 / nu
+        last_h = 1.0 - (n - 1).astype(dtype) * h
         per_point = substeps if isinstance(substeps, int) else self.max_substeps
 
         def advance(k, carry):
             y, acc = carry
-            y = step(k.astype(dtype) * h, y, h)
+            y = step(k.astype(dtype) * h, y, jnp.where(k == n - 1, last_h, h))
             return y, (acc if observe is None else observe(y, acc))
 
         def run(first, last, most, carry):
@@ -305,11 +313,16 @@ class FixedSteps(AbstractIntegrator):
             y1, acc = run(jnp.zeros((), jnp.int32), n, points * per_point, (y0, acc))
             return y1, None, acc
 
+        def ends_before(t):
+            # Step ends at k/nu (k < n) and 1: how many lie at or before t < 1.
+            return jnp.minimum(jnp.floor(t * nu).astype(jnp.int32), n - 1)
+
         def interval(carry, j):
-            last = ((j + 1) * n) // points
-            y, acc = run((j * n) // points, last, per_point, carry)
-            reached = last.astype(dtype) * h
-            rest = (j + 1).astype(dtype) / points - reached
+            t = (j + 1).astype(dtype) / points
+            last = jnp.where(j + 1 == points, n, ends_before(t))
+            y, acc = run(ends_before(j.astype(dtype) / points), last, per_point + 1, carry)
+            reached = jnp.where(last == n, 1.0, last.astype(dtype) * h)
+            rest = t - reached
             point = jax.lax.cond(rest > 0, lambda y: step(reached, y, rest), lambda y: y, y)
             return (y, acc), keep(point)
 

@@ -50,7 +50,7 @@ def _vee_of_skew_part(W: Float[Array, "3 3 k"]) -> Float[Array, "3 k"]:
 def _tip_pose_and_conditions(robot, integrator, rotation, translation, loads, x):
     """Tip position, rotation and the tip conditions for unknowns `x`, one integration."""
     field = Field(robot, translation, loads)
-    secs = stacked_sections(robot, translation)
+    secs = stacked_sections(robot, translation, loads)
     substeps = jax.lax.stop_gradient(integrator.substeps(robot))
     end = shoot(field, rotation, x, secs, integrator, substeps, kinematics=True).end
     return end.position, end.frame @ rotation_z(end.twist[0]), conditions(field, end)

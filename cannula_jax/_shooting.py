@@ -55,13 +55,20 @@ import jax.numpy as jnp
 from ._custom_types import Array
 from ._integrator import AbstractIntegrator, integrate
 from ._loads import Loads
-from ._robot import Robot, sections
+from ._robot import Robot, sections, tip_arc_lengths
 from ._vector_field import Field, SectionData, State
 
 
-def stacked_sections(robot: Robot, translation) -> SectionData:
-    """The sections of `_robot.sections` with each tube's precurvature at their middles,
-    stacked along a leading axis (what `integrate` scans over)."""
+def stacked_sections(robot: Robot, translation, loads: Loads | None = None) -> SectionData:
+    r"""The sections of `_robot.sections` with each tube's precurvature at their middles,
+    stacked along a leading axis (what `integrate` scans over).
+
+    `rate` bounds the curvature on each section, for the per-section step rule: each tube's
+    largest $|\kappa_i| + |\tau_i|$ there, plus, with loads, what they can bend the tubes
+    present by, $M/W$ with $W = \sum E_iI_i$ and $M = |l| + |f|(\ell_1 - s_k) + |g|\sum_i
+    \rho_iA_i(\ell_i - s_k)^2/2$ the largest moment of the loads beyond the section's
+    start $s_k$, and the Jacobi fields' wavenumber $\sqrt{N/W}$ under the largest force
+    there, $N = |f| + |g|\sum_i\rho_iA_i(\ell_i - s_k)$."""
     cut = sections(robot, translation)
     middle = 0.5 * (cut.lower + cut.upper)
     kappa, tau, rate = [], [], []
@@ -78,13 +85,38 @@ def stacked_sections(robot: Robot, translation) -> SectionData:
             where = cut.lower[:, None] + jnp.linspace(0.0, 1.0, 5) * span
             ks, ts = jax.vmap(jax.vmap(prec))(where - translation[i])
             rate.append(jnp.max(jnp.abs(ks) + jnp.abs(ts), axis=1).astype(cut.lower.dtype))
+    rate = jnp.stack(rate, axis=-1)
+    if loads is not None:
+        present = cut.present.astype(cut.lower.dtype)
+        tips = tip_arc_lengths(robot, translation)
+        beyond = jnp.clip(tips[None, :] - cut.lower[:, None], 0.0)  # (sections, tubes)
+        moment = force = jnp.zeros_like(cut.lower)
+        if loads.tip_moment is not None:
+            moment = moment + jnp.linalg.norm(loads.tip_moment)
+        if loads.tip_force is not None:
+            size = jnp.linalg.norm(loads.tip_force)
+            force = force + size
+            moment = moment + size * beyond[:, 0]
+        if loads.gravity is not None:
+            line_mass = jnp.stack([t.line_mass for t in robot.tubes])[None, :]
+            size = jnp.linalg.norm(loads.gravity)
+            force = force + size * jnp.sum(line_mass * beyond, axis=1)
+            moment = moment + size * 0.5 * jnp.sum(line_mass * beyond**2, axis=1)
+        stiffness = jnp.sum(present * robot.bending_stiffness[None, :], axis=1)
+        stiffness = jnp.where(stiffness > 0, stiffness, 1.0)
+        # The curvature the loads can add, and the wavenumber of the Jacobi fields (the
+        # Newton tangents) under an axial force, sqrt(|n| / EI), which a column has even
+        # where the moment vanishes.
+        bend = moment / stiffness + jnp.sqrt(force / stiffness)
+        # Only a step count: no derivative (a norm's is NaN at a zero load).
+        rate = rate + jax.lax.stop_gradient(bend)[:, None]
     return SectionData(
         lower=cut.lower,
         upper=cut.upper,
         present=cut.present.astype(cut.lower.dtype),
         kappa=jnp.stack(kappa, axis=-1),
         tau=jnp.stack(tau, axis=-1),
-        rate=jnp.stack(rate, axis=-1),
+        rate=rate,
     )
 
 

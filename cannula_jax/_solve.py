@@ -61,7 +61,8 @@ def prepare(robot: Robot, rotation, translation, loads: Loads | None):
     translation = jnp.where(ok, translation, jnp.zeros_like(translation))
     rotation = jnp.where(ok, rotation, jnp.zeros_like(rotation))
     field = Field(robot, translation, loads)
-    return actuation_ok, parameters_ok, rotation, field, stacked_sections(robot, translation)
+    secs = stacked_sections(robot, translation, loads)
+    return actuation_ok, parameters_ok, rotation, field, secs
 
 
 def unknowns_from_guess(robot: Robot, guess, loaded: bool, dtype):

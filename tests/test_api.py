@@ -166,12 +166,14 @@ def test_stored_stages_change_nothing_but_the_layout():
 
 def test_per_section_steps_keep_the_saved_points_on_the_closed_form_arc():
     # One tube, straight for 40 mm, then a 60 mm arc of curvature 10 1/m: the rule gives
-    # each section 2 steps (bending angles 0 and 0.6 rad), so four of each section's six
-    # saved points lie between step ends. Every point must still be on the closed-form
+    # the sections 2 and 2.4 steps (bending angles 0 and 0.6 rad), so most of each
+    # section's six saved points lie between step ends. Every point must still be on the closed-form
     # shape, p(s) = (0, -(1 - cos k(s-a))/k, a + sin k(s-a)/k) past a (bending toward -y).
     k, a = 10.0, 0.04
     robot = cj.Robot([tube(length=0.1, precurvature=cj.Arc(k, start=a))])
-    sol = cj.solve(robot, jnp.zeros(1), jnp.zeros(1), integrator=cj.FixedSteps(per_section=True))
+    default = cj.FixedSteps()
+    assert default.per_section
+    sol = cj.solve(robot, jnp.zeros(1), jnp.zeros(1), integrator=default)
     s = np.asarray(sol.s)
     bent = np.clip(s - a, 0.0, None)
     want = np.stack(
@@ -179,7 +181,8 @@ def test_per_section_steps_keep_the_saved_points_on_the_closed_form_arc():
     )
     assert s.shape == (13,)  # s = 0 and six points on each of the two sections
     assert_close("backbone", sol.position, want, atol=2e-8)
-    uniform = cj.solve(robot, jnp.zeros(1), jnp.zeros(1), integrator=cj.FixedSteps())
+    uniform = cj.FixedSteps(per_section=False)
+    uniform = cj.solve(robot, jnp.zeros(1), jnp.zeros(1), integrator=uniform)
     assert_close("uniform backbone", uniform.position, want, atol=2e-9)
     # Fewer steps than the uniform rule, so not the same discretisation to round-off.
     assert float(jnp.max(jnp.abs(sol.position - uniform.position))) > 1e-13

@@ -208,13 +208,14 @@ def test_boundary_form_of_a_column_is_the_closed_form(bundle):
     GJ = np.asarray(robot.torsional_stiffness)
     integrator = _integrator.FixedSteps()
     substeps = integrator.substeps(robot)
-    secs = _shooting.stacked_sections(robot, translation)
     rotation = jnp.zeros(3)
     for fraction in (0.5, 1.5):
         P = fraction * np.pi**2 * EI / (4 * 0.1**2)
         loads = _loads.make_loads(
             "test", robot, jnp.asarray([0.0, 0.0, -P]), None, None, jnp.float64
         )
+        # The sections know the load (the per-section step rule counts its bending).
+        secs = _shooting.stacked_sections(robot, translation, loads)
         field = _vector_field.Field(robot, translation, loads)
         x = jnp.zeros(5)
         shot = _shooting.shoot(
