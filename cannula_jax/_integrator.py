@@ -81,8 +81,8 @@ class AbstractIntegrator(eqx.Module):
         return 1
 
     def section_steps(self, section, substeps):
-        """Steps across `section` (a traced count), or `None` for `points_per_section *
-        substeps` on every section."""
+        """Steps across `section` (a traced real number), or `None` for
+        `points_per_section * substeps` on every section."""
         del section, substeps
         return None
 

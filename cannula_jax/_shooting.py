@@ -54,7 +54,7 @@ import jax.numpy as jnp
 
 from ._custom_types import Array
 from ._integrator import AbstractIntegrator, integrate
-from ._loads import Loads
+from ._loads import Loads, hanging_mass
 from ._robot import Robot, sections, tip_arc_lengths
 from ._vector_field import Field, SectionData, State
 
@@ -86,22 +86,25 @@ def stacked_sections(robot: Robot, translation, loads: Loads | None = None) -> S
             ks, ts = jax.vmap(jax.vmap(prec))(where - translation[i])
             rate.append(jnp.max(jnp.abs(ks) + jnp.abs(ts), axis=1).astype(cut.lower.dtype))
     rate = jnp.stack(rate, axis=-1)
+    present = cut.present.astype(cut.lower.dtype)
     if loads is not None:
-        present = cut.present.astype(cut.lower.dtype)
         tips = tip_arc_lengths(robot, translation)
-        beyond = jnp.clip(tips[None, :] - cut.lower[:, None], 0.0)  # (sections, tubes)
         moment = force = jnp.zeros_like(cut.lower)
         if loads.tip_moment is not None:
             moment = moment + jnp.linalg.norm(loads.tip_moment)
         if loads.tip_force is not None:
             size = jnp.linalg.norm(loads.tip_force)
             force = force + size
-            moment = moment + size * beyond[:, 0]
+            moment = moment + size * (tips[0] - cut.lower)
         if loads.gravity is not None:
-            line_mass = jnp.stack([t.line_mass for t in robot.tubes])[None, :]
+            line_mass = jnp.stack([t.line_mass for t in robot.tubes])
             size = jnp.linalg.norm(loads.gravity)
-            force = force + size * jnp.sum(line_mass * beyond, axis=1)
-            moment = moment + size * 0.5 * jnp.sum(line_mass * beyond**2, axis=1)
+            # The tubes present on a section reach past its start; no other tube does.
+            force = force + size * jax.vmap(hanging_mass, (None, None, 0, 0))(
+                line_mass, tips, present, cut.lower
+            )
+            beyond = present * (tips[None, :] - cut.lower[:, None])
+            moment = moment + size * 0.5 * jnp.sum(line_mass[None, :] * beyond**2, axis=1)
         stiffness = jnp.sum(present * robot.bending_stiffness[None, :], axis=1)
         stiffness = jnp.where(stiffness > 0, stiffness, 1.0)
         # The curvature the loads can add, and the wavenumber of the Jacobi fields (the
@@ -113,7 +116,7 @@ def stacked_sections(robot: Robot, translation, loads: Loads | None = None) -> S
     return SectionData(
         lower=cut.lower,
         upper=cut.upper,
-        present=cut.present.astype(cut.lower.dtype),
+        present=present,
         kappa=jnp.stack(kappa, axis=-1),
         tau=jnp.stack(tau, axis=-1),
         rate=rate,

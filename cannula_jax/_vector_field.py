@@ -69,8 +69,8 @@ from ._robot import Robot, tip_arc_lengths
 class SectionData(eqx.Module):
     r"""What is fixed on one section of the backbone: its ends, which tubes are present
     (1.0 or 0.0), each tube's precurvature at the section's middle (used by
-    piecewise-constant shapes), and the largest $|\kappa_i| + |\tau_i|$ of each tube on
-    it, 1/m (the step rule's `FixedSteps(per_section=True)`)."""
+    piecewise-constant shapes), and a bound on each tube's curvature there, 1/m, for the
+    per-section step rule (see `_shooting.stacked_sections`)."""
 
     lower: Scalar
     upper: Scalar

@@ -167,8 +167,9 @@ def test_stored_stages_change_nothing_but_the_layout():
 def test_per_section_steps_keep_the_saved_points_on_the_closed_form_arc():
     # One tube, straight for 40 mm, then a 60 mm arc of curvature 10 1/m: the rule gives
     # the sections 2 and 2.4 steps (bending angles 0 and 0.6 rad), so most of each
-    # section's six saved points lie between step ends. Every point must still be on the closed-form
-    # shape, p(s) = (0, -(1 - cos k(s-a))/k, a + sin k(s-a)/k) past a (bending toward -y).
+    # section's six saved points lie between step ends. Every point must still be on the
+    # closed-form shape, p(s) = (0, -(1 - cos k(s-a))/k, a + sin k(s-a)/k) past a (bending
+    # toward -y).
     k, a = 10.0, 0.04
     robot = cj.Robot([tube(length=0.1, precurvature=cj.Arc(k, start=a))])
     default = cj.FixedSteps()
