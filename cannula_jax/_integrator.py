@@ -110,6 +110,20 @@ def _axpy(y, h, ks, coefficients):
     return jtu.tree_map(combine, y, *[k for _, k in terms])
 
 
+def _loop(first, last, most: int, body: Callable, carry, masked: bool):
+    """`lax.fori_loop(first, last, body, carry)`, or with `masked` a scan of the static
+    length `most` (>= `last - first`) whose surplus trips are skipped by a `cond`: the form
+    reverse-mode autodiff goes through when the bounds are traced."""
+    if not masked:
+        return jax.lax.fori_loop(first, last, body, carry)
+
+    def trip(carry, k):
+        k = first + k
+        return jax.lax.cond(k < last, body, lambda _, carry: carry, k, carry), None
+
+    return jax.lax.scan(trip, carry, jnp.arange(most, dtype=jnp.int32))[0]
+
+
 def total_bending_angle(robot):
     r"""$\Theta = \max_i \int_0^{L_i} |\kappa_i(\sigma)|\,d\sigma$, rad (traced or not)."""
     angles = []
@@ -248,24 +262,19 @@ class FixedSteps(AbstractIntegrator):
         def interval(carry, j):
             y, acc = carry
             start = j * (h * substeps)
-            if isinstance(substeps, int):
-                # Known when tracing (a concrete robot): a loop of static length, which
-                # every autodiff mode goes through.
-                if substeps == 1:
-                    y = step(start, y, h)
-                else:
-                    y = jax.lax.fori_loop(0, substeps, lambda k, y: step(start + k * h, y, h), y)
-            elif differentiable:
-                # Reverse-mode autodiff needs a loop of static length: skip the surplus.
-                def sub(y, k):
-                    y = jax.lax.cond(
-                        k < substeps, lambda y: step(start + k * h, y, h), lambda y: y, y
-                    )
-                    return y, None
-
-                y, _ = jax.lax.scan(sub, y, jnp.arange(self.max_substeps, dtype=dtype))
+            if isinstance(substeps, int) and substeps == 1:
+                y = step(start, y, h)
             else:
-                y = jax.lax.fori_loop(0, substeps, lambda k, y: step(start + k * h, y, h), y)
+                # Known when tracing (a concrete robot), `substeps` gives a loop of static
+                # length, which every autodiff mode goes through; traced, it is masked.
+                y = _loop(
+                    0,
+                    substeps,
+                    self.max_substeps,
+                    lambda k, y: step(start + k * h, y, h),
+                    y,
+                    differentiable and not isinstance(substeps, int),
+                )
             # Observed and saved inside the loop: nothing but what is asked for is stacked.
             if observe is not None:
                 acc = observe(y, acc)
@@ -298,16 +307,7 @@ class FixedSteps(AbstractIntegrator):
             return y, (acc if observe is None else observe(y, acc))
 
         def run(first, last, most, carry):
-            if not differentiable:
-                return jax.lax.fori_loop(first, last, advance, carry)
-
-            # Reverse-mode autodiff needs a loop of static length: skip the surplus.
-            def sub(carry, k):
-                k = first + k
-                skip = lambda _, carry: carry  # noqa: E731
-                return jax.lax.cond(k < last, advance, skip, k, carry), None
-
-            return jax.lax.scan(sub, carry, jnp.arange(most, dtype=jnp.int32))[0]
+            return _loop(first, last, most, advance, carry, differentiable)
 
         if not save:
             y1, acc = run(jnp.zeros((), jnp.int32), n, points * per_point, (y0, acc))
