@@ -507,11 +507,16 @@ def work_precision(robot, base_translation, spread, size, seed):
             if reference[key] is not None:
                 tip = np.asarray(result.tip_position[i])
                 errors.append(float(np.max(np.abs(reference[key] - tip))))
-        label = f"{name}, {per_section} steps/section" + (" (default)" if steps is None else "")
+        # The default gives each section the steps its own bending needs, up to the cap.
+        varying = steps is None and integrator.per_section
+        label = f"{name}, {'<= ' if varying else ''}{per_section} steps/section" + (
+            " (default)" if steps is None else ""
+        )
         point = dict(
             label=label,
             solver=name,
             steps=per_section,
+            per_section=varying,
             us_per_solve=1e6 * t,
             max_tip_error_m=max(errors, default=np.nan),
             converged=float(np.mean(result.converged)),
@@ -638,7 +643,7 @@ def plot(points, path):
             )
             for p in pts:
                 ax.annotate(
-                    str(p["steps"]),
+                    ("<=" if p.get("per_section") else "") + str(p["steps"]),
                     (p["us_per_solve"], max(p["max_tip_error_m"], 1e-16)),
                     textcoords="offset points",
                     xytext=(4, 4),
