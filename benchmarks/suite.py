@@ -523,7 +523,7 @@ def work_precision(robot, base_translation, spread, size, seed):
         )
         points.append(point)
         print(
-            f"    {label:<32} {point['us_per_solve']:8.1f} us/solve, "
+            f"    {label:<38} {point['us_per_solve']:8.1f} us/solve, "
             f"tip error {point['max_tip_error_m']:.2e} m",
             flush=True,
         )

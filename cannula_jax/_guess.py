@@ -40,9 +40,11 @@ cost. Where $E_L$ has one minimum (most
 configurations) one Newton solve suffices.
 
 **Coarse polish** ([`solve_batch`][] only). There the first start (the lowest minimum's)
-is then moved by three Newton steps of the shooting problem itself on a coarse
-discretisation, two Tsit5 steps per section (`coarse_polish`); it is kept only where those
-steps stayed finite and the last one was below 1e-2 relative, else the rigid guess is.
+is then moved by a few steps of Newton's method on the shooting problem itself on a coarse
+discretisation, two Tsit5 steps per section (`coarse_polish`): without loads one Newton
+step and three chord steps (its Jacobian kept, the backbone integrated without tangents),
+with loads two of each. It is kept only where those steps stayed finite and the last one
+was below 1e-2 relative, else the rigid guess is.
 The coarse root lies within about 1e-4 (paper robot) to 1e-6 (staggered, helical robots)
 of the fine one, so Newton on the fine discretisation then needs one or two steps instead
 of about four, while a coarse step over many lanes costs a third of a fine one or less.
@@ -65,7 +67,7 @@ import numpy as np
 from ._compile import computed_once
 from ._integrator import FixedSteps, integrate
 from ._loads import combined_force
-from ._shooting import base_twist, eliminate, newton_step, smallest_pivot
+from ._shooting import base_twist, chord_step, eliminate, newton_step, smallest_pivot
 from ._vector_field import State
 
 #: The share of a tube's length beyond s = 0 that its lumped torsion spring counts.
@@ -332,17 +334,26 @@ def retry_shifts(num_tubes: int, dtype) -> np.ndarray:
     return np.asarray(rows, dtype=dtype).reshape(-1, num_tubes)
 
 
-#: The first start is polished by `COARSE_ITERATIONS` Newton steps on `COARSE_STEPS`
-#: Runge--Kutta steps per section.
+#: The first start is polished on `COARSE_STEPS` Runge--Kutta steps per section by
+#: `COARSE_SCHEDULE[loaded] = (newton, chord)` steps: Newton steps, then chord steps
+#: with the last Newton step's Jacobian (no tangents). Measured in one process against
+#: three Newton steps (4 000 random actuations unloaded, 3 000 under the benchmarks' tip
+#: force; the same equilibria to 1.7e-13 m): unloaded, one Newton and three chord steps
+#: gave +5 / +12 / +17 % throughput (paper / staggered / helical) with the fine Newton
+#: steps per configuration about the same (4.57 / 1.77 / 1.12 -> 4.51 / 1.84 / 1.20);
+#: under loads the first Jacobian, at the guessed base moment, is too far from the
+#: root's for that (staggered: 2.81 -> 4.01 fine steps), and two of each gave +2 / +2 /
+#: +6 %.
 COARSE_STEPS = 2
-COARSE_ITERATIONS = 3
+COARSE_SCHEDULE = {False: (1, 3), True: (2, 2)}
 #: The largest relative last step of a coarse polish that is kept.
 COARSE_ACCEPT = 1e-2
 
 
 def coarse_polish(field, rotation, secs, x, integrator, active=None):
-    r"""`x` moved by a few Newton steps on a coarse discretisation (`COARSE_STEPS`
-    Tsit5 steps per section), or `x` itself where they did not settle.
+    r"""`x` moved by a few Newton and chord steps on a coarse discretisation
+    (`COARSE_STEPS` Tsit5 steps per section, `COARSE_SCHEDULE`), or `x` itself where
+    they did not settle.
 
     The coarse problem's root lies close to the fine one's (measured: within 1e-4
     relative on the paper robot, 1e-6 on the staggered and helical robots of the
@@ -356,17 +367,27 @@ def coarse_polish(field, rotation, secs, x, integrator, active=None):
         coarse = FixedSteps(steps=COARSE_STEPS)
     tol = jnp.asarray(1e-12, x.dtype)
 
+    def relative(new, delta):
+        return jnp.max(jnp.abs(delta) / (1.0 + jnp.abs(new)))
+
     def body(_, carry):
-        y, ok, _ = carry
-        new, _, finite, _, _, delta, _ = newton_step(
+        y, ok, _, _ = carry
+        new, _, finite, _, _, delta, jac = newton_step(
             field, rotation, y, secs, coarse, 1, tol, tol, active, energy=False
         )
-        last = jnp.max(jnp.abs(delta) / (1.0 + jnp.abs(new)))
         # A step that is not finite makes the polish void: `x` is returned, not `new`.
-        return new, ok & finite, last
+        return new, ok & finite, relative(new, delta), jac
 
-    start = (x, jnp.ones((), bool), jnp.full((), jnp.inf, x.dtype))
-    y, ok, last = jax.lax.fori_loop(0, COARSE_ITERATIONS, body, start)
+    def chord(_, carry):
+        y, ok, _, jac = carry
+        new, finite, delta = chord_step(field, rotation, y, secs, coarse, 1, jac, active)
+        return new, ok & finite, relative(new, delta), jac
+
+    k = x.shape[0]
+    start = (x, jnp.ones((), bool), jnp.full((), jnp.inf, x.dtype), jnp.eye(k, dtype=x.dtype))
+    newton, chords = COARSE_SCHEDULE[field.loaded]
+    carry = jax.lax.fori_loop(0, newton, body, start)
+    y, ok, last, _ = jax.lax.fori_loop(0, chords, chord, carry)
     return jnp.where(ok & (last < COARSE_ACCEPT), y, x)
 
 

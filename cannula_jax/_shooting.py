@@ -475,6 +475,23 @@ def total_energy(field: Field, x, end: State):
     return end.energy + transmission, work
 
 
+def _newton_delta(jacobian, r):
+    """The step $J^{-1} r$ (unrolled elimination)."""
+    return jnp.stack(eliminate(_rows(jacobian), [r[i] for i in range(r.shape[0])])[0])
+
+
+def chord_step(field, rotation, x, secs, integrator, substeps, jacobian, active=None):
+    """One chord step from `x`: Newton's step with a Jacobian given (of an earlier
+    iterate), so that the pass integrates the backbone alone, no tangents. Returns
+    `(new, finite, delta)`."""
+    shot = shoot(
+        field, rotation, x, secs, integrator, substeps, active=active, differentiable=False
+    )
+    delta = _newton_delta(jacobian, conditions(field, shot.end))
+    new = x - delta
+    return new, jnp.all(jnp.isfinite(new)), delta
+
+
 def newton_step(
     field, rotation, x, secs, integrator, substeps, rtol, atol, active=None, *, energy=True
 ):
@@ -502,8 +519,7 @@ def newton_step(
         differentiable=False,
     )
     end, jac, margin = shot.end, shot.jacobian, shot.margin
-    r = conditions(field, end)
-    delta = jnp.stack(eliminate(_rows(jac), [r[i] for i in range(r.shape[0])])[0])
+    delta = _newton_delta(jac, conditions(field, end))
     new = x - delta
     finite = jnp.all(jnp.isfinite(new))
     small = jnp.all(jnp.abs(delta) < atol + rtol * jnp.abs(new))

@@ -64,6 +64,42 @@ def test_coarse_polish_moves_the_first_start_next_to_the_root(test_robot, batch)
     assert np.all(near < 1e-2 * far), (near, far)
 
 
+def test_chord_step_with_the_jacobian_at_its_point_is_the_newton_step(test_robot):
+    # The polish's chord steps keep an earlier Jacobian and integrate no tangents; given
+    # the Jacobian at their own point they are Newton's step, and repeated they converge
+    # (linearly) to the same root as Newton.
+    from cannula_jax._guess import start_table
+    from cannula_jax._integrator import FixedSteps, static_substeps
+    from cannula_jax._shooting import chord_step, newton_step
+    from cannula_jax._solve import PRIMARY_STARTS, prepare
+
+    integrator = FixedSteps(steps=2)
+    substeps = static_substeps(integrator, test_robot)
+    rotation = jnp.array([0.4, -1.1, 2.3])
+    translation = jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION)
+    _, _, rotation, field, secs = prepare(test_robot, rotation, translation, None)
+    x = start_table(field, rotation, secs, integrator, substeps, PRIMARY_STARTS)[0][0]
+    tol = jnp.asarray(1e-12)
+
+    @jax.jit
+    def run(x):
+        newton = newton_step(field, rotation, x, secs, integrator, substeps, tol, tol, energy=False)
+        chord, finite, _ = chord_step(field, rotation, x, secs, integrator, substeps, newton[6])
+        y, jac = newton[0], newton[6]
+        for _ in range(8):
+            y = chord_step(field, rotation, y, secs, integrator, substeps, jac)[0]
+        root = x
+        for _ in range(8):
+            root = newton_step(field, rotation, root, secs, integrator, substeps, tol, tol)[0]
+        return newton[0], chord, finite, y, root
+
+    newton, chord, finite, chords, root = run(x)
+    assert bool(finite)
+    assert np.max(np.abs(np.asarray(root - x))) > 1e-2  # the start is not the root
+    np.testing.assert_allclose(chord, newton, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(chords, root, rtol=0, atol=1e-8)
+
+
 def test_solve_batch_flags_an_invalid_element(batch):
     _, _, out = batch
     assert not bool(out.converged[5])
