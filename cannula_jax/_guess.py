@@ -47,7 +47,8 @@ with loads two of each. It is kept only where those steps stayed finite and the 
 was below 1e-2 relative, else the rigid guess is.
 The coarse root lies within about 1e-4 (paper robot) to 1e-6 (staggered, helical robots)
 of the fine one, so Newton on the fine discretisation then needs one or two steps instead
-of about four, while a coarse step over many lanes costs a third of a fine one or less.
+of about four, while a coarse chord step over many lanes costs a fraction of a fine Newton
+step.
 Measured on 10 000 random actuations of each benchmark robot: the fine Newton steps per
 configuration fall from 6.9 / 4.0 / 3.2 to 5.7 / 1.7 / 1.1 (paper / staggered / helical),
 and every equilibrium is the one found without the polish (tips within 6e-14 m; and the
@@ -358,9 +359,12 @@ def coarse_polish(field, rotation, secs, x, integrator, active=None):
     The coarse problem's root lies close to the fine one's (measured: within 1e-4
     relative on the paper robot, 1e-6 on the staggered and helical robots of the
     benchmarks), so Newton on the fine discretisation needs about two steps from it
-    instead of four from the rigid guess, while a coarse step costs a third of a fine one
-    or less. The coarse steps are those of `integrator` where it is a [`FixedSteps`][] (its
-    solver and `stored_stages`), with `steps=COARSE_STEPS`; Tsit5 otherwise."""
+    instead of four from the rigid guess. A coarse Newton step costs a third of a fine one
+    on the paper robot (6 steps per section) and about as much where steps per section give
+    few (the staggered robot), so after the first the polish takes chord steps, which
+    integrate no tangents. The coarse steps are those of `integrator` where it is a
+    [`FixedSteps`][] (its solver and `stored_stages`), with `steps=COARSE_STEPS`; Tsit5
+    otherwise."""
     if isinstance(integrator, FixedSteps):
         coarse = dataclasses.replace(integrator, steps=COARSE_STEPS)
     else:
