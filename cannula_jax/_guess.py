@@ -337,14 +337,14 @@ def retry_shifts(num_tubes: int, dtype) -> np.ndarray:
 
 #: The first start is polished on `COARSE_STEPS` Runge--Kutta steps per section by
 #: `COARSE_SCHEDULE[loaded] = (newton, chord)` steps: Newton steps, then chord steps
-#: with the last Newton step's Jacobian (no tangents). Measured in one process against
-#: three Newton steps (4 000 random actuations unloaded, 3 000 under the benchmarks' tip
-#: force; the same equilibria to 1.7e-13 m): unloaded, one Newton and three chord steps
-#: gave +5 / +12 / +17 % throughput (paper / staggered / helical) with the fine Newton
-#: steps per configuration about the same (4.57 / 1.77 / 1.12 -> 4.51 / 1.84 / 1.20);
-#: under loads the first Jacobian, at the guessed base moment, is too far from the
-#: root's for that (staggered: 2.81 -> 4.01 fine steps), and two of each gave +2 / +2 /
-#: +6 %.
+#: with the last Newton step's Jacobian (no tangents; at least one Newton step comes
+#: first). Measured in one process against three Newton steps (6 000 random actuations
+#: unloaded, 4 000 under the benchmarks' tip force): 1.02x / 1.19x / 1.15x throughput
+#: unloaded (paper / staggered / helical), the fine Newton steps per configuration about
+#: the same (4.60 / 1.77 / 1.13 -> 4.54 / 1.86 / 1.22), and 1.04x / 1.05x / 1.10x loaded;
+#: the same equilibria to 6e-14 m but one loaded helical actuation, now on a stable one of
+#: lower potential energy. Under loads the first Jacobian, at the guessed base moment, is
+#: too far from the root's for three chord steps (staggered: 2.81 -> 4.01 fine steps).
 COARSE_STEPS = 2
 COARSE_SCHEDULE = {False: (1, 3), True: (2, 2)}
 #: The largest relative last step of a coarse polish that is kept.

@@ -63,12 +63,6 @@ SECONDARY_MAX_STEPS = 12
 #: to the next.
 LOAD_STEP_TOLERANCE = 1e-3
 
-#: Whether a load step after the second starts from the secant through the two before it
-#: instead of from the last one's end. Measured under the benchmarks' tip force, 3 000
-#: random actuations: the continued configurations took 46.5 instead of 54.7 Newton steps
-#: (helical robot) and 47.7 instead of 57.9 (staggered test robot), the same equilibria.
-SECANT_PREDICTOR = True
-
 
 def _take(tree, index):
     return jax.tree.map(lambda x: x[index], tree)
@@ -268,8 +262,11 @@ def lanes(
         t = jnp.where(free | job_end, 0, jnp.where(next_load, t + 1, t))
         restart = free | job_end
         # The next load step starts from the secant through the last two load steps' ends
-        # (equal load increments): x(t + 1) ~ 2 x(t) - x(t - 1).
-        secant = next_load & (lane["t"] >= 1) & SECANT_PREDICTOR
+        # (equal load increments): x(t + 1) ~ 2 x(t) - x(t - 1). Measured under the
+        # benchmarks' tip force, 3 000 random actuations: the continued configurations took
+        # 46.5 Newton steps (helical robot) and 47.7 (staggered test robot), against 54.7
+        # and 57.9 from the last end, with the same equilibria.
+        secant = next_load & (lane["t"] >= 1)
         ahead = new + jnp.where(secant[:, None], new - lane["anchor"], 0.0)
         x = jnp.where(restart[:, None], jax.vmap(guess)(e_next, j), ahead)
         anchor = jnp.where(next_load[:, None], new, lane["anchor"])
