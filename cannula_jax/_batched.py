@@ -213,7 +213,15 @@ def _chunk(robot, rotations, translations, loads, guesses, real, integrator, opt
             active,
         )
 
-    return jax.vmap(evaluate)(jnp.arange(N), found["x"], found)
+    # In blocks of `lanes` too, for the same reason as the start table: vmapped over the
+    # whole chunk, each kernel of the pass streams (N,)-long arrays through the cache.
+    # Measured in one process against the vmap, in turn (1e4 actuations, two devices):
+    # 26.1k -> 27.9k /s (paper), 18.1k -> 20.2k (staggered), 13.9k -> 15.6k (helical); under
+    # the benchmark's tip force (4 000): 11.0k -> 12.2k, 4.7k -> 5.0k, 1.65k -> 2.13k /s;
+    # the same tips to 1.2e-16 m.
+    return jax.lax.map(
+        lambda args: evaluate(*args), (jnp.arange(N), found["x"], found), batch_size=lanes
+    )
 
 
 @jit
