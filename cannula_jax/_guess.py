@@ -224,12 +224,16 @@ def smallest(values, count: int):
     big = jnp.finfo(values.dtype).max
     # Below +inf, so that an index already taken (set to +inf) is never taken again.
     key = jnp.where(jnp.isnan(values) | (values > big), big, values)
-    picked = []
-    for _ in range(count):
-        index = jnp.argmin(key)
-        picked.append(index)
-        key = key.at[index].set(jnp.inf)
-    return jnp.stack(picked)
+
+    # A loop, not `count` unrolled passes: XLA:CPU compiles a small loop as one kernel
+    # where `enable_loop_kernels` lets it, and runs each unrolled pass as kernels of its own.
+    def take(k, carry):
+        key, picked = carry
+        index = jnp.argmin(key).astype(jnp.int32)
+        return key.at[index].set(jnp.inf), picked.at[k].set(index)
+
+    picked = jnp.zeros(count, jnp.int32)
+    return jax.lax.fori_loop(0, count, take, (key, picked))[1]
 
 
 def lumped_minima(field, rotation, P, Q, count: int, iterations: int = 12):

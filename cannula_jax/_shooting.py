@@ -475,7 +475,7 @@ def total_energy(field: Field, x, end: State):
     return end.energy + transmission, work
 
 
-def _newton_delta(jacobian, r):
+def newton_delta(jacobian, r):
     """The step $J^{-1} r$ (unrolled elimination)."""
     return jnp.stack(eliminate(_rows(jacobian), [r[i] for i in range(r.shape[0])])[0])
 
@@ -487,7 +487,7 @@ def chord_step(field, rotation, x, secs, integrator, substeps, jacobian, active=
     shot = shoot(
         field, rotation, x, secs, integrator, substeps, active=active, differentiable=False
     )
-    delta = _newton_delta(jacobian, conditions(field, shot.end))
+    delta = newton_delta(jacobian, conditions(field, shot.end))
     new = x - delta
     return new, jnp.all(jnp.isfinite(new)), delta
 
@@ -519,7 +519,7 @@ def newton_step(
         differentiable=False,
     )
     end, jac, margin = shot.end, shot.jacobian, shot.margin
-    delta = _newton_delta(jac, conditions(field, end))
+    delta = newton_delta(jac, conditions(field, end))
     new = x - delta
     finite = jnp.all(jnp.isfinite(new))
     small = jnp.all(jnp.abs(delta) < atol + rtol * jnp.abs(new))

@@ -27,6 +27,7 @@ from ._shooting import (
     base_twist,
     bending_scale,
     conditions,
+    newton_delta,
     shoot,
     stacked_sections,
     total_energy,
@@ -360,10 +361,6 @@ def _error_estimate(field, rotation, x, secs, integrator, substeps, tip, jacobia
         fine = dataclasses.replace(integrator, per_section=False)
         fine_substeps = 2 * substeps
 
-    # Inverted once, out of the loop, and applied elementwise in it: a LAPACK call (or a
-    # `dot`) in the loop would keep XLA:CPU from compiling the loop as one kernel.
-    inverse = jnp.linalg.inv(jacobian)
-
     def fine_pass(i, carry):
         # Pass 0 at x gives the Newton step to the finer root; pass 1 there gives its tip.
         # One loop of two passes, not two passes: the compiled program has one copy of
@@ -372,7 +369,10 @@ def _error_estimate(field, rotation, x, secs, integrator, substeps, tip, jacobia
         end = shoot(
             field, rotation, at, secs, fine, fine_substeps, kinematics=True, differentiable=False
         ).end
-        step = jnp.sum(inverse * conditions(field, end)[None, :], axis=1)
+        # By unrolled elimination, not LAPACK: a custom call (or a `dot`) in the loop would
+        # keep XLA:CPU from compiling the loop as one kernel, and inverting outside it
+        # costs a solve three LAPACK kernels (about 15 us of 0.35 ms on one core).
+        step = newton_delta(jacobian, conditions(field, end))
         return jnp.where(i == 0, x - step, at), end.position
 
     _, tip_fine = jax.lax.fori_loop(0, 2, fine_pass, (x, tip))
