@@ -34,7 +34,7 @@ import numpy as np
 
 from ._compile import jit
 from ._custom_types import Array, ArrayLike, Bool, Float, Int
-from ._guess import start_table
+from ._guess import start_tables
 from ._integrator import AbstractIntegrator, FixedSteps, static_substeps
 from ._loads import Loads, make_loads
 from ._robot import Robot
@@ -160,12 +160,6 @@ def _chunk(robot, rotations, translations, loads, guesses, real, integrator, opt
     def problem(e, scale=1.0):
         return field_of(e).scaled(scale), rot[e], jax.tree.map(lambda v: v[e], secs)
 
-    def starts(e):
-        field, rotation, sec = problem(e)
-        return start_table(
-            field, rotation, sec, integrator, substeps, PRIMARY_STARTS, active, polish=True
-        )
-
     N = rotations.shape[0]
     warm = guesses is not None
     if warm and branch == "nearest":
@@ -175,7 +169,18 @@ def _chunk(robot, rotations, translations, loads, guesses, real, integrator, opt
         # In blocks of `lanes` configurations, not all N at once: the start table's
         # Newton polish (`_guess.coarse_polish`) on (N,)-long arrays runs out of cache
         # (measured on the helical robot, 1e4 actuations: 159 -> ~60 us per actuation).
-        table, primary = jax.lax.map(starts, jnp.arange(N), batch_size=lanes)
+        # A block's lumped search runs Newton from its real starts only
+        # (`_guess.start_tables`); the last block is padded with the last configuration.
+        blocks = -(-N // lanes)
+        configs = jnp.minimum(jnp.arange(blocks * lanes), N - 1).reshape(blocks, lanes)
+
+        def starts(block):
+            return start_tables(
+                problem, block, integrator, substeps, PRIMARY_STARTS, active, polish=True
+            )
+
+        table, primary = jax.lax.map(starts, configs)
+        table, primary = table.reshape((-1,) + table.shape[2:])[:N], primary.reshape(-1)[:N]
         slots = PRIMARY_STARTS
         if warm:
             table = jnp.concatenate([guesses[:, None, :], table], axis=1)

@@ -236,13 +236,49 @@ def smallest(values, count: int):
     return jax.lax.fori_loop(0, count, take, (key, picked))[1]
 
 
-def lumped_minima(field, rotation, P, Q, count: int, iterations: int = 12):
-    """Up to `count` distinct local minima of $E_L$, lowest first.
+def _lumped_terms(P, Q, phi0, spring, d):
+    r"""Gradient, Hessian (lists of arrays) and value of $E_L$ at the offsets `d` (a list of
+    $n$ arrays) from $\phi^0$. `P[i, j]`, `Q[i, j]`, `phi0[i]` and `spring[i]` are scalars
+    (one configuration) or arrays of the shape of `d[i]` (one entry per start)."""
+    R = range(len(d))
+    gb, Hb, Eb = bending_terms(P, Q, [phi0[i] + d[i] for i in R], stored=True)
+    g = [spring[i] * d[i] + gb[i] for i in R]
+    H = [[Hb[i][k] + (spring[i] if k == i else 0.0) for k in R] for i in R]
+    return g, H, Eb + sum(0.5 * spring[i] * d[i] ** 2 for i in R)
 
-    Returns `(phi, valid)`: `(count, n)` angles (rows past the number found repeat the
-    first) and `(count,)` booleans (the first is always True: the lowest minimum found,
-    or $\\phi^0$ if Newton found none).
-    """
+
+def lumped_newton(P, Q, phi0, spring, lipschitz, d, iterations: int = 12):
+    r"""`iterations` safeguarded Newton steps on $E_L$ from the offsets `d` (a list of $n$
+    arrays, each entry its own array over the starts, so that the search is elementwise
+    work on contiguous vectors). The coefficients are scalars or per-start arrays, as in
+    `_lumped_terms`; `lipschitz` bounds $\nabla^2 E_L$ (the gradient step where the
+    Hessian is not positive definite). Steps are clipped to 0.5 rad."""
+    n = len(d)
+    R = range(n)
+
+    def newton(d, _):
+        g, H, _ = _lumped_terms(P, Q, phi0, spring, d)
+        # Stored once: the elimination and the pivots read each entry many times.
+        entries = jnp.broadcast_arrays(*g, *[entry for row in H for entry in row])
+        flat = computed_once(jnp.stack(entries))
+        g, H = [flat[i] for i in R], [[flat[n + i * n + k] for k in R] for i in R]
+        step, _ = eliminate(H, g)
+        ok = smallest_pivot(H) > 0
+        for value in step:
+            ok = ok & jnp.isfinite(value)
+        step = [jnp.where(ok, st, gi / lipschitz) for st, gi in zip(step, g)]
+        return [di - jnp.clip(st, -0.5, 0.5) for di, st in zip(d, step)], None
+
+    return jax.lax.scan(newton, list(d), None, length=iterations)[0]
+
+
+def lumped_setup(field, rotation, P, Q, count: int):
+    r"""The lumped search of one configuration up to its Newton steps.
+
+    Returns `(phi0, spring, lipschitz, starts, real)`: $\phi^0$, the springs' stiffnesses
+    $G_iJ_i/\ell_i$ (`(n,)`), the bound of [`lumped_newton`][], the `(2 count, n)` offsets
+    to start Newton from (the grid's discrete local minima, lowest first) and `(2 count,)`
+    which of them are such minima (the rows after the last are fillers, never minima)."""
     n = field.n
     phi0 = actuator_angles(field, rotation)
     dtype = phi0.dtype
@@ -250,34 +286,6 @@ def lumped_minima(field, rotation, P, Q, count: int, iterations: int = 12):
     spring = field.GJ / jnp.maximum(length, 1e-3 * jnp.max(length))
     rho = jnp.sqrt(P**2 + Q**2) * (1.0 - jnp.eye(n, dtype=dtype))
     lipschitz = jnp.max(spring) + 2.0 * jnp.max(jnp.sum(rho, axis=1))
-
-    # Each entry of the small n x n algebra is its own array over the grid's points
-    # (unrolled), so the search is elementwise work on contiguous vectors.
-    R = range(n)
-
-    def local(d):
-        """Gradient, Hessian (lists of arrays) and value of $E_L$ at the offsets `d`."""
-        gb, Hb, Eb = bending_terms(P, Q, [phi0[i] + d[i] for i in R], stored=True)
-        g = [spring[i] * d[i] + gb[i] for i in R]
-        H = [[Hb[i][k] + (spring[i] if k == i else 0.0) for k in R] for i in R]
-        return g, H, Eb + sum(0.5 * spring[i] * d[i] ** 2 for i in R)
-
-    def positive_definite(H):
-        return smallest_pivot(H) > 0
-
-    def newton(d, _):
-        g, H, _ = local(d)
-        # Stored once: the elimination and the pivots read each entry many times.
-        entries = jnp.broadcast_arrays(*g, *[entry for row in H for entry in row])
-        flat = computed_once(jnp.stack(entries))
-        g, H = [flat[i] for i in R], [[flat[n + i * n + k] for k in R] for i in R]
-        step, _ = eliminate(H, g)
-        ok = positive_definite(H)
-        for value in step:
-            ok = ok & jnp.isfinite(value)
-        step = [jnp.where(ok, st, gi / lipschitz) for st, gi in zip(step, g)]
-        return [di - jnp.clip(st, -0.5, 0.5) for di, st in zip(d, step)], None
-
     # The lumped energy on a grid of relative angles (tube 1 at phi^0); Newton runs only
     # from the grid's discrete local minima (periodic neighbours), lowest first.
     # The bending energy depends on the relative angles only, so each grid point gets the
@@ -289,7 +297,7 @@ def lumped_minima(field, rotation, P, Q, count: int, iterations: int = 12):
     # Stored once: the neighbour tests and the picks below read every point several times.
     on_grid = computed_once(
         grid_bending_energy(P, Q, phi0, relative)
-        + sum(0.5 * spring[i] * grid[:, i] ** 2 for i in R)
+        + sum(0.5 * spring[i] * grid[:, i] ** 2 for i in range(n))
     )
     if n > 1:
         table = on_grid.reshape((per,) * (n - 1))
@@ -302,16 +310,18 @@ def lumped_minima(field, rotation, P, Q, count: int, iterations: int = 12):
         lowest = jnp.ones(1, bool)
     # Twice as many as wanted: two grid minima may lead to one minimum.
     pick = smallest(jnp.where(lowest, on_grid, jnp.inf), min(2 * count, grid.shape[0]))
-    starts = grid[pick]
-    d, _ = jax.lax.scan(newton, [starts[:, i] for i in R], None, length=iterations)
-    g, H, energies = local(d)
+    return phi0, spring, lipschitz, grid[pick], lowest[pick]
+
+
+def lumped_select(P, Q, phi0, spring, real, ends, count: int):
+    """The distinct local minima of $E_L$ among Newton's `ends` (`(starts, n)` offsets; a
+    row that is not `real` is never one), lowest first: `(phi, valid)` as in
+    [`lumped_minima`][]."""
+    n = phi0.shape[0]
+    g, H, energies = _lumped_terms(P, Q, phi0, spring, [ends[:, i] for i in range(n)])
     scale = jnp.max(spring)
-    minimum = (
-        lowest[pick]
-        & positive_definite(H)
-        & (jnp.max(jnp.abs(jnp.stack(g)), axis=0) < 1e-6 * scale)
-    )
-    ends = jnp.stack(d, axis=1)  # (starts, n)
+    settled = jnp.max(jnp.abs(jnp.stack(g)), axis=0) < 1e-6 * scale
+    minimum = real & (smallest_pivot(H) > 0) & settled
     order = smallest(jnp.where(minimum, energies, jnp.inf), ends.shape[0])
     ends, minimum = ends[order], minimum[order]
     # A minimum is new unless an earlier (lower) one lies within 0.05 rad of it.
@@ -324,6 +334,72 @@ def lumped_minima(field, rotation, P, Q, count: int, iterations: int = 12):
     valid = jnp.arange(count) < jnp.maximum(found, 1)
     phi = jnp.where(found > 0, phi0[None, :] + ends[index], phi0[None, :])
     return phi, valid
+
+
+def lumped_minima(field, rotation, P, Q, count: int, iterations: int = 12):
+    r"""Up to `count` distinct local minima of $E_L$, lowest first.
+
+    Returns `(phi, valid)`: `(count, n)` angles (rows past the number found repeat the
+    first) and `(count,)` booleans (the first is always True: the lowest minimum found,
+    or $\phi^0$ if Newton found none).
+    """
+    phi0, spring, lipschitz, starts, real = lumped_setup(field, rotation, P, Q, count)
+    d = lumped_newton(
+        P, Q, phi0, spring, lipschitz, [starts[:, i] for i in range(field.n)], iterations
+    )
+    return lumped_select(P, Q, phi0, spring, real, jnp.stack(d, axis=1), count)
+
+
+def lumped_newton_compacted(P, Q, phi0, spring, lipschitz, starts, real, iterations: int = 12):
+    r"""[`lumped_newton`][] for a block of $B$ configurations at once, run only from their
+    `real` starts: `P`, `Q` `(B, n, n)`, `phi0`, `spring` `(B, n)`, `lipschitz` `(B,)`,
+    `starts` `(B, S, n)`, `real` `(B, S)`. Returns the `(B, S, n)` ends (a start that is not
+    real is returned as it is; [`lumped_select`][] never reads it).
+
+    Most configurations have one or two discrete grid minima of the $S = 8$ rows picked
+    (measured on 4 096 random actuations: 1.8 on the paper robot, 2.8 on the staggered test
+    robot), so Newton on all $BS$ rows is mostly spent on fillers. Here the real starts of
+    the block are gathered, in order, into rounds of $B$ (as many as they fill) with their
+    configurations' coefficients, and each round runs the same Newton steps; the ends are
+    those of Newton on every row, row for row. Where the real rows would fill more than
+    half of the $S$ rounds, one round runs over all rows instead."""
+    B, S, n = starts.shape
+    flat = real.reshape(-1)
+    total = jnp.sum(flat)
+    # The real rows first, in order; the fill never lands (the scatter below drops it).
+    order = jnp.nonzero(flat, size=B * S, fill_value=0)[0]
+    ends = starts.reshape(B * S, n)
+
+    def one_round(width, r, ends):
+        """Newton on the real rows `r width` to `(r + 1) width` (in `order`)."""
+        slots = jax.lax.dynamic_slice(order, (r * width,), (width,))
+        taken = r * width + jnp.arange(width) < total
+        config = slots // S
+        per = lambda v: jnp.moveaxis(v[config], 0, -1)  # noqa: E731 (..., width) per start
+        d = lumped_newton(
+            per(P),
+            per(Q),
+            per(phi0),
+            per(spring),
+            lipschitz[config],
+            [ends[slots, i] for i in range(n)],
+            iterations,
+        )
+        target = jnp.where(taken, slots, B * S)
+        return ends.at[target].set(jnp.stack(d, axis=1), mode="drop")
+
+    def rounds_of_b(ends):
+        def body(carry):
+            r, ends = carry
+            return r + 1, one_round(B, r, ends)
+
+        return jax.lax.while_loop(lambda c: c[0] < rounds, body, (jnp.int32(0), ends))[1]
+
+    rounds = (total + B - 1) // B
+    # Where the real rows fill more than half the rounds (e.g. four tubes, whose 512-point
+    # grid has many minima), one round over all rows: a round's fixed cost is its kernels.
+    ends = jax.lax.cond(2 * rounds > S, lambda ends: one_round(B * S, 0, ends), rounds_of_b, ends)
+    return ends.reshape(B, S, n)
 
 
 def retry_shifts(num_tubes: int, dtype) -> np.ndarray:
@@ -411,6 +487,36 @@ def start_table(
     """
     P, Q = coefficients(field, secs, integrator, substeps, active)
     phi, valid = lumped_minima(field, rotation, P, Q, count)
+    return _table(field, rotation, secs, integrator, active, P, Q, phi, valid, polish)
+
+
+def start_tables(
+    problem, configs, integrator, substeps, count: int, active=None, polish: bool = False
+):
+    """[`start_table`][] for a block of configurations at once: `configs` are `(B,)`
+    indices and `problem(e)` gives `(field, rotation, secs)` of one. The same tables, with
+    the lumped search's Newton steps run only from real starts
+    ([`lumped_newton_compacted`][]): measured on 4 096 random actuations in blocks of 128
+    (one core), the start table took 30.3 -> 16.8 us per actuation (paper robot) and
+    47.8 -> 35.9 us (staggered test robot) with Newton from 2 and 3 rows instead of 8."""
+
+    def setup(e):
+        field, rotation, secs = problem(e)
+        P, Q = coefficients(field, secs, integrator, substeps, active)
+        return (P, Q) + lumped_setup(field, rotation, P, Q, count)
+
+    P, Q, phi0, spring, lipschitz, starts, real = jax.vmap(setup)(configs)
+    ends = lumped_newton_compacted(P, Q, phi0, spring, lipschitz, starts, real)
+
+    def finish(e, P, Q, phi0, spring, real, ends):
+        field, rotation, secs = problem(e)
+        phi, valid = lumped_select(P, Q, phi0, spring, real, ends, count)
+        return _table(field, rotation, secs, integrator, active, P, Q, phi, valid, polish)
+
+    return jax.vmap(finish)(configs, P, Q, phi0, spring, real, ends)
+
+
+def _table(field, rotation, secs, integrator, active, P, Q, phi, valid, polish):
     phi0 = actuator_angles(field, rotation)
     shifts = jnp.asarray(retry_shifts(field.n, phi0.dtype))
     angles = jnp.concatenate([phi, phi0[None, :] + shifts])

@@ -236,3 +236,57 @@ def test_lumped_model_sees_two_minima_past_its_closed_form_threshold():
             P, Q = _guess.coefficients(field, secs, integrator, integrator.substeps(robot))
             _, valid = _guess.lumped_minima(field, jnp.asarray([0.0, np.pi]), P, Q, 4)
             assert int(np.sum(valid)) == expected, (transmission, factor)
+
+
+def test_block_start_tables_are_the_per_configuration_tables(test_robot):
+    # `solve_batch` runs the lumped search's Newton steps of a block only from its real
+    # starts (in rounds, or one round over all rows where they are many); the tables are
+    # those of `start_table` per configuration, which runs Newton from every row.
+    from cannula_jax import _guess
+    from cannula_jax._integrator import FixedSteps, static_substeps
+    from cannula_jax._solve import PRIMARY_STARTS, prepare
+
+    integrator = FixedSteps()
+    substeps = static_substeps(integrator, test_robot)
+    rng = np.random.default_rng(11)
+    rotations = jnp.asarray(rng.uniform(-np.pi, np.pi, (12, 3)))
+    translations = jnp.asarray(np.tile(cj.examples.TEST_ROBOT_TRANSLATION, (12, 1)))
+
+    def problem(e):
+        _, _, rotation, field, secs = prepare(test_robot, rotations[e], translations[e], None)
+        return field, rotation, secs
+
+    @jax.jit
+    def tables():
+        each = jax.vmap(
+            lambda e: _guess.start_table(*problem(e), integrator, substeps, PRIMARY_STARTS)
+        )(jnp.arange(12))
+        block = _guess.start_tables(problem, jnp.arange(12), integrator, substeps, PRIMARY_STARTS)
+
+        def setup(e):
+            field, rotation, secs = problem(e)
+            P, Q = _guess.coefficients(field, secs, integrator, substeps)
+            return (P, Q) + _guess.lumped_setup(field, rotation, P, Q, PRIMARY_STARTS)
+
+        P, Q, phi0, spring, lipschitz, starts, real = jax.vmap(setup)(jnp.arange(12))
+        rows = [starts[..., i].reshape(-1) for i in range(3)]
+        per = lambda v: jnp.moveaxis(jnp.repeat(v, starts.shape[1], axis=0), 0, -1)  # noqa: E731
+        every = jnp.stack(
+            _guess.lumped_newton(
+                per(P), per(Q), per(phi0), per(spring), jnp.repeat(lipschitz, starts.shape[1]), rows
+            ),
+            axis=1,
+        ).reshape(starts.shape)
+        # All rows real: more than half the rounds, so the one round over all rows.
+        full = _guess.lumped_newton_compacted(
+            P, Q, phi0, spring, lipschitz, starts, jnp.ones_like(real)
+        )
+        return each, block, real, every, full
+
+    each, block, real, every, full = tables()
+    real = np.asarray(real)
+    assert 0 < real.sum() < real.size // 2  # the rounds of the block, not the full round
+    assert np.any(real.sum(axis=1) > 1)  # some configuration has several grid minima
+    np.testing.assert_allclose(block[0], each[0], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(block[1], each[1])
+    np.testing.assert_allclose(full, every, rtol=0, atol=1e-12)
