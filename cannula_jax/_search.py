@@ -11,7 +11,8 @@ policy, `branch`:
   is kept (continuation along a path). Otherwise, and from scratch, every primary start is
   run and the stable equilibrium of **lowest potential energy** among them is kept; if none
   is stable, the fallbacks are tried in order until one is. The primary starts after the
-  first get at most `SECONDARY_MAX_STEPS` Newton steps each (the others `max_steps`).
+  first get at most `SECONDARY_MAX_STEPS` Newton steps each (the others `max_steps`), and
+  are given up earlier where their steps have not contracted (`SECONDARY_ABANDON`).
   `multistable` says that another stable equilibrium, distinct from the one kept, was seen.
 - `"nearest"`: Newton from the first start only (the warm start, or the lumped model's
   lowest minimum).
@@ -58,6 +59,21 @@ _PREDICT_BELOW_RELATIVE = 1e-6
 #: <= 7 (staggered test robot), while the second starts of the paper robot took 18.4 steps
 #: on average under the full budget.
 SECONDARY_MAX_STEPS = 12
+
+#: A further primary start is also given up once its Newton step, from the
+#: `SECONDARY_PATIENCE + 1`-th on, is still larger than `SECONDARY_ABANDON` relative to
+#: $1 + |x|$: Newton in a root's basin has contracted by then. Measured on 4 096 random
+#: actuations of the paper robot (two seeds, unloaded and under the benchmarks' tip force):
+#: every other stable root that a second start reached within the budget took steps of at
+#: most 0.13 from the fifth on, while the starts that wandered (to no root, or after 10--30
+#: steps to the first start's root) took steps of about 1 and more; given up there, the
+#: second starts took a third fewer Newton steps (0.66x). On the staggered and helical
+#: robots second starts mostly converge within 4--6 steps; of the few that wander and then
+#: converge within the budget, some land on another stable root (2 of 14 000 second starts
+#: here, both of higher energy than the first start's root, after steps of 1.4--5.2 and
+#: 0.96--20), which is then not seen: only `multistable` differs.
+SECONDARY_PATIENCE = 4
+SECONDARY_ABANDON = 1.0
 
 #: The relative step below which an intermediate load step of the continuation hands over
 #: to the next.
@@ -209,7 +225,8 @@ def lanes(
         # smaller budget: see SECONDARY_MAX_STEPS.
         secondary = (j > W) & (j < first_continued)
         budget = jnp.where(secondary, min(max_steps, SECONDARY_MAX_STEPS), max_steps)
-        job_end = busy & ~next_load & (converged | ~finite | (it >= budget))
+        hopeless = secondary & (it > SECONDARY_PATIENCE) & (relative > SECONDARY_ABANDON)
+        job_end = busy & ~next_load & (converged | ~finite | (it >= budget) | hopeless)
         got = job_end & converged
         stable = got & (margin > 0)
         scale = 1.0 + jnp.maximum(
