@@ -496,9 +496,11 @@ def start_tables(
     """[`start_table`][] for a block of configurations at once: `configs` are `(B,)`
     indices and `problem(e)` gives `(field, rotation, secs)` of one. The same tables, with
     the lumped search's Newton steps run only from real starts
-    ([`lumped_newton_compacted`][]): measured on 4 096 random actuations in blocks of 128
-    (one core), the start table took 30.3 -> 16.8 us per actuation (paper robot) and
-    47.8 -> 35.9 us (staggered test robot) with Newton from 2 and 3 rows instead of 8."""
+    ([`lumped_newton_compacted`][]). Measured on 4 096 random actuations in blocks of 128
+    (one XLA device), the start table with the coarse polish took 30.3 -> 21.1 us per
+    actuation on the paper robot and 47.8 -> 41.1 us on the staggered test robot; in
+    alternating processes `solve_batch` ran 1.2x / 1.1x faster (1e4 actuations, two
+    devices; README, *Speed*), the four-tube robot's the same."""
 
     def setup(e):
         field, rotation, secs = problem(e)
