@@ -388,6 +388,8 @@ def lumped_newton_compacted(P, Q, phi0, spring, lipschitz, starts, real, iterati
         target = jnp.where(taken, slots, B * S)
         return ends.at[target].set(jnp.stack(d, axis=1), mode="drop")
 
+    rounds = (total + B - 1) // B
+
     def rounds_of_b(ends):
         def body(carry):
             r, ends = carry
@@ -395,7 +397,6 @@ def lumped_newton_compacted(P, Q, phi0, spring, lipschitz, starts, real, iterati
 
         return jax.lax.while_loop(lambda c: c[0] < rounds, body, (jnp.int32(0), ends))[1]
 
-    rounds = (total + B - 1) // B
     # Where the real rows fill more than half the rounds (e.g. four tubes, whose 512-point
     # grid has many minima), one round over all rows: a round's fixed cost is its kernels.
     ends = jax.lax.cond(2 * rounds > S, lambda ends: one_round(B * S, 0, ends), rounds_of_b, ends)
