@@ -124,22 +124,28 @@ def _loop(first, last, most: int, body: Callable, carry, masked: bool):
     return jax.lax.scan(trip, carry, jnp.arange(most, dtype=jnp.int32))[0]
 
 
-def total_bending_angle(robot):
-    r"""$\Theta = \max_i \int_0^{L_i} |\kappa_i(\sigma)|\,d\sigma$, rad (traced or not)."""
+def total_bending_angle(robot, xp=jnp):
+    r"""$\Theta = \max_i \int_0^{L_i} |\kappa_i(\sigma)|\,d\sigma$, rad (traced or not).
+
+    `xp` is the array namespace: `numpy` evaluates the piecewise-constant tubes of a
+    concrete robot without JAX (each eager JAX operation is compiled at its first use in
+    a process: about 0.3 s of the first `solve`'s compile on a 2-core machine)."""
     angles = []
     for tube in robot.tubes:
         prec = tube.precurvature
         if prec.is_piecewise_constant:
-            if prec.starts.shape[0] == 0:
-                angles.append(0.0 * tube.length)
+            starts, length = xp.asarray(prec.starts), xp.asarray(tube.length)
+            if starts.shape[0] == 0:
+                angles.append(0.0 * length)
                 continue
-            ends = jnp.concatenate([prec.starts[1:], tube.length[None]])
-            angles.append(jnp.sum(jnp.abs(prec.curvatures) * jnp.clip(ends - prec.starts, 0.0)))
+            ends = xp.concatenate([starts[1:], length[None]])
+            spans = xp.maximum(ends - starts, 0.0)
+            angles.append(xp.sum(xp.abs(xp.asarray(prec.curvatures)) * spans))
         else:
             sigma = jnp.linspace(0.0, 1.0, 65) * tube.length
             kappa = jnp.abs(jax.vmap(lambda x: prec(x)[0])(sigma))
-            angles.append(jnp.trapezoid(kappa, sigma))
-    return jnp.max(jnp.stack(angles))
+            angles.append(xp.asarray(jnp.trapezoid(kappa, sigma)))
+    return xp.max(xp.stack(angles))
 
 
 class FixedSteps(AbstractIntegrator):
@@ -200,11 +206,11 @@ class FixedSteps(AbstractIntegrator):
     def max_substeps(self) -> int:
         return -(-_MAX_STEPS // _POINTS) if self.steps is None else 1
 
-    def substeps(self, robot):
+    def substeps(self, robot, xp=jnp):
         if self.steps is not None:
             return 1
-        steps = jnp.clip(jnp.ceil(2.5 * total_bending_angle(robot)), _POINTS, _MAX_STEPS)
-        return jnp.ceil(steps / _POINTS).astype(jnp.int32)
+        steps = xp.clip(xp.ceil(2.5 * total_bending_angle(robot, xp)), _POINTS, _MAX_STEPS)
+        return xp.ceil(steps / _POINTS).astype(xp.int32)
 
     def section_steps(self, section, substeps):
         if self.steps is not None or not self.per_section:
@@ -545,8 +551,11 @@ def static_substeps(integrator: AbstractIntegrator, robot) -> int | None:
             pass
     # Inside a user's `jit` the robot closed over is concrete, but jnp operations on it
     # would be staged out: evaluate the rule eagerly where its inputs allow.
-    with jax.ensure_compile_time_eval():
-        value = integrator.substeps(robot)
+    if key is not None and isinstance(integrator, FixedSteps):
+        value = integrator.substeps(robot, xp=np)
+    else:
+        with jax.ensure_compile_time_eval():
+            value = integrator.substeps(robot)
     try:
         value = value if isinstance(value, int) else int(value)
     except (TypeError, jax.errors.ConcretizationTypeError, jax.errors.TracerIntegerConversionError):

@@ -157,7 +157,13 @@ def lanes(
         field, rotation, secs = problem(e, scale)
         return newton_step(field, rotation, x, secs, integrator, substeps, rtol, atol, active)
 
-    step = jax.vmap(step_one)
+    if lanes == 1:
+        # One lane (`solve`): the step traced as it is, not through `vmap`'s batching
+        # (which about doubles the tracing, a second of the compile); the same program.
+        def step(e, x, scale):
+            return jax.tree.map(lambda v: v[None], step_one(e[0], x[0], scale[0]))
+    else:
+        step = jax.vmap(step_one)
     slots = jnp.arange(lanes)
     e0 = fetch(slots)
     zero_i = jnp.zeros(lanes, int)
