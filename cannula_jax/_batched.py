@@ -229,7 +229,7 @@ def _chunk(robot, rotations, translations, loads, guesses, real, integrator, opt
     )
 
 
-@jit
+@jit(throughput=True)
 def _solve_chunk(robot, rotations, translations, loads, guesses, real, integrator, options, mesh):
     run = lambda a, b, l, g, r: _chunk(robot, a, b, l, g, r, integrator, options)  # noqa: E731
     if mesh is None:

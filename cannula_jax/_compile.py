@@ -9,6 +9,15 @@ kernels the classic one compiles much faster and runs as fast (measured on the p
 solve 0.61 ms instead of 0.65 ms, the same equilibrium to the last digit printed).
 Later jaxlibs (0.12) have no such option; there the default is used.
 
+On the CPU the programs are also compiled at LLVM optimisation level 1
+(`xla_backend_optimization_level`; XLA's default is higher): a single solve's kernels are
+too small for the further passes to matter, and those passes take a tenth of its compile. Measured
+(paper robot, 2-core CPU, jax 0.10.2, in turn in fresh processes): `solve` compiled in
+3.32--3.51 s instead of 3.62--3.75 s, the warm solve 0.75--0.81 ms against 0.76--0.88 ms,
+the same tips. [`solve_batch`][]'s lanes are long vectorised loops, where level 1 ran the
+start table 3--5 % and the closing pass 10--14 % slower (one device, 4 096 actuations): it keeps
+the default level (`jit(..., throughput=True)`).
+
 Every compiled entry point of the library goes through [`jit`][] below. A caller who wraps
 library functions in a `jax.jit` of their own compiles that program with their own options:
 pass `compiler_options=cj.compiler_options()` to get the same ones.
@@ -20,22 +29,34 @@ import equinox as eqx
 
 #: The options tried, in order of preference; each is kept only where the jaxlib knows it.
 _PREFERRED = {"xla_cpu_use_fusion_emitters": False}
+#: Added on the CPU backend for latency-bound programs (everything but the batched lanes).
+_LATENCY = {"xla_backend_optimization_level": 1}
 
 
 @functools.cache
-def compiler_options() -> dict:
+def compiler_options(throughput: bool = False) -> dict:
     """The XLA compiler options the library compiles its programs with.
+
+    **Arguments:**
+
+    - `throughput`: the options of [`solve_batch`][]'s program (long loops over many
+      lanes) instead of those of single solves, Jacobians and the loops around them.
 
     **Returns:** a dict for `jax.jit(..., compiler_options=...)`: the classic CPU emitter
     (`{"xla_cpu_use_fusion_emitters": False}`) where the installed jaxlib has that option,
-    else `{}`. Decided once per process, by compiling a one-element program with it (a
-    jaxlib that does not know an option refuses it at compile time).
+    and on the CPU, unless `throughput`, LLVM optimisation level 1
+    (`"xla_backend_optimization_level": 1`); `{}` where the jaxlib knows neither. Decided
+    once per process, by compiling a one-element program with each (a jaxlib that does not
+    know an option refuses it at compile time).
     """
     import jax
     import jax.numpy as jnp
 
+    wanted = dict(_PREFERRED)
+    if not throughput and jax.default_backend() == "cpu":
+        wanted.update(_LATENCY)
     options = {}
-    for name, value in _PREFERRED.items():
+    for name, value in wanted.items():
         try:
             probe = jax.jit(lambda x: x + 1, compiler_options={name: value})
             jax.block_until_ready(probe(jnp.zeros((), jnp.int32)))
@@ -190,14 +211,16 @@ def _pin_to_one_core() -> None:
     os.environ.setdefault("NPROC", "1")
 
 
-def jit(fun):
-    """`eqx.filter_jit(fun)`, compiled with [`compiler_options`][] when called at the top
-    level (JAX takes compiler options only there: under a caller's `jit`, `vmap` or `grad`
-    the program is the caller's, compiled with the caller's options). The options are
-    decided at the first call, so importing the library neither starts JAX's backend nor
-    compiles anything."""
+def jit(fun=None, *, throughput: bool = False):
+    """`eqx.filter_jit(fun)`, compiled with [`compiler_options`][]`(throughput)` when called
+    at the top level (JAX takes compiler options only there: under a caller's `jit`, `vmap`
+    or `grad` the program is the caller's, compiled with the caller's options). The options
+    are decided at the first call, so importing the library neither starts JAX's backend
+    nor compiles anything."""
     import jax
 
+    if fun is None:
+        return functools.partial(jit, throughput=throughput)
     plain = eqx.filter_jit(fun)
     tuned = None
 
@@ -207,7 +230,7 @@ def jit(fun):
         if any(isinstance(v, jax.core.Tracer) for v in jax.tree.leaves((args, kwargs))):
             return plain(*args, **kwargs)
         if tuned is None:
-            options = compiler_options()
+            options = compiler_options(throughput)
             tuned = eqx.filter_jit(fun, compiler_options=options) if options else plain
         try:
             return tuned(*args, **kwargs)

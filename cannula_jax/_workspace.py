@@ -95,7 +95,7 @@ def _tip_quantities(sol) -> dict:
     )
 
 
-@jit
+@jit(throughput=True)  # a vmap over a chunk: long vectorised loops, as in solve_batch
 def _solve_chunk(robot, rotation, translation, options: dict) -> dict:
     # Only the tip quantities leave the compiled function, so the saved backbones of a
     # chunk are never materialised as outputs.

@@ -59,6 +59,8 @@ def test_compiler_options_are_accepted_and_every_compile_path_gives_one_answer(t
     assert isinstance(options, dict)
     if options:  # this jaxlib has them: jax.jit takes them as they are
         assert float(jax.jit(lambda x: 2 * x, compiler_options=options)(1.5)) == 3.0
+    # solve_batch's options: those of the single solves less the latency-only ones.
+    assert set(cj.compiler_options(throughput=True).items()) <= set(options.items())
     a = jnp.array([0.3, -1.0, 2.0])
     b = jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION)
     direct = cj.solve(test_robot, a, b).tip_position  # the library's own jit, with options
