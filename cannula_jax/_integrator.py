@@ -110,6 +110,11 @@ def _axpy(y, h, ks, coefficients):
     return jtu.tree_map(combine, y, *[k for _, k in terms])
 
 
+def _select(condition, a: PyTree, b: PyTree) -> PyTree:
+    """`a` where `condition` (a scalar) holds, else `b`, leaf by leaf."""
+    return jtu.tree_map(lambda u, v: jnp.where(condition, u, v), a, b)
+
+
 def _loop(first, last, most: int, body: Callable, carry, masked: bool):
     """`lax.fori_loop(first, last, body, carry)`, or with `masked` a scan of the static
     length `most` (>= `last - first`) whose surplus trips are skipped by a `cond`: the form
@@ -326,10 +331,26 @@ class FixedSteps(AbstractIntegrator):
         def interval(carry, j):
             t = (j + 1).astype(dtype) / points
             last = jnp.where(j + 1 == points, n, ends_before(t))
-            y, acc = run(ends_before(j.astype(dtype) / points), last, per_point + 1, carry)
             reached = jnp.where(last == n, 1.0, last.astype(dtype) * h)
             rest = t - reached
-            point = jax.lax.cond(rest > 0, lambda y: step(reached, y, rest), lambda y: y, y)
+
+            def trip(k, carry):
+                # The steps `first` to `last - 1` along the trajectory, then one more trip
+                # off it, from the last step end to the point (of length 0 where they
+                # coincide, which leaves the state as it is): one `step` in the program,
+                # where a separate step for the point doubled the pass's compile.
+                y, acc, point = carry
+                off = k == last
+                start = jnp.where(off, reached, k.astype(dtype) * h)
+                length = jnp.where(off, rest, jnp.where(k == n - 1, last_h, h))
+                new = step(start, y, length)
+                if observe is not None:
+                    acc = _select(off, acc, observe(new, acc))
+                return _select(off, y, new), acc, _select(off, new, point)
+
+            y, acc = carry
+            first = ends_before(j.astype(dtype) / points)
+            y, acc, point = _loop(first, last + 1, per_point + 2, trip, (y, acc, y), differentiable)
             return (y, acc), keep(point)
 
         (y1, acc), ys = jax.lax.scan(interval, (y0, acc), jnp.arange(points, dtype=jnp.int32))
