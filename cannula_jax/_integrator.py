@@ -337,8 +337,9 @@ class FixedSteps(AbstractIntegrator):
             def trip(k, carry):
                 # The steps `first` to `last - 1` along the trajectory, then one more trip
                 # off it, from the last step end to the point (of length 0 where they
-                # coincide, which leaves the state as it is): one `step` in the program,
-                # where a separate step for the point doubled the pass's compile.
+                # coincide, which leaves the state as it is): one `step` in the program
+                # instead of a second copy for the points (measured: 0.4--0.5 s of the
+                # four-tube robot's `solve` compile), the same backbone to the last bit.
                 y, acc, point = carry
                 off = k == last
                 start = jnp.where(off, reached, k.astype(dtype) * h)

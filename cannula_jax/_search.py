@@ -158,8 +158,8 @@ def lanes(
         return newton_step(field, rotation, x, secs, integrator, substeps, rtol, atol, active)
 
     if lanes == 1:
-        # One lane (`solve`): the step traced as it is, not through `vmap`'s batching
-        # (which about doubles the tracing, a second of the compile); the same program.
+        # One lane (`solve`): the step traced as it is, not through `vmap`'s batching,
+        # which about doubled its tracing (0.6 s of the paper robot's compile).
         def step(e, x, scale):
             return jax.tree.map(lambda v: v[None], step_one(e[0], x[0], scale[0]))
     else:
