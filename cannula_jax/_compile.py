@@ -46,24 +46,41 @@ def compiler_options(throughput: bool = False) -> dict:
     (`{"xla_cpu_use_fusion_emitters": False}`) where the installed jaxlib has that option,
     and on the CPU, unless `throughput`, LLVM optimisation level 1
     (`"xla_backend_optimization_level": 1`); `{}` where the jaxlib knows neither. Decided
-    once per process, by compiling a one-element program with each (a jaxlib that does not
-    know an option refuses it at compile time).
+    once per process, by compiling a one-element program with them (a jaxlib that does not
+    know an option refuses it at compile time; then each is tried alone).
     """
     import jax
-    import jax.numpy as jnp
 
     wanted = dict(_PREFERRED)
     if not throughput and jax.default_backend() == "cpu":
         wanted.update(_LATENCY)
-    options = {}
-    for name, value in wanted.items():
-        try:
-            probe = jax.jit(lambda x: x + 1, compiler_options={name: value})
-            jax.block_until_ready(probe(jnp.zeros((), jnp.int32)))
-        except Exception:  # "No such compile option": this jaxlib has no such knob
-            continue
-        options[name] = value
-    return options
+    # One probe for all of them where the jaxlib takes them (each costs a compile, about
+    # 50 ms on a 2-core machine, on every command-line call).
+    if _accepts(wanted):
+        return wanted
+    return {name: value for name, value in wanted.items() if _accepts({name: value})}
+
+
+#: The options a probe compiled with, as (name, value) pairs.
+_ACCEPTED: set = set()
+
+
+def _accepts(options: dict) -> bool:
+    """Whether this jaxlib compiles a program with `options` (known from an earlier probe
+    with all of them, or by a probe now)."""
+    import jax
+    import jax.numpy as jnp
+
+    items = set(options.items())
+    if items <= _ACCEPTED:
+        return True
+    try:
+        probe = jax.jit(lambda x: x + 1, compiler_options=options)
+        jax.block_until_ready(probe(jnp.zeros((), jnp.int32)))
+    except Exception:  # "No such compile option": this jaxlib has no such knob
+        return False
+    _ACCEPTED.update(items)
+    return True
 
 
 #: The XLA:CPU backend option behind [`enable_loop_kernels`][].
