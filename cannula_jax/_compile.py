@@ -12,7 +12,7 @@ Later jaxlibs (0.12) have no such option; there the default is used.
 On the CPU the programs are also compiled at LLVM optimisation level 1
 (`xla_backend_optimization_level`; XLA's default is higher): a single solve's kernels are
 too small for the further passes to matter, and those passes take a tenth of its compile. Measured
-(paper robot, 2-core CPU, jax 0.10.2, in turn in fresh processes): `solve` compiled in
+(paper robot, 2-core CPU, jax 0.10.2, in turn in fresh processes): XLA compiled `solve` in
 3.32--3.51 s instead of 3.62--3.75 s, the warm solve 0.75--0.81 ms against 0.76--0.88 ms,
 the same tips. [`solve_batch`][]'s lanes are long vectorised loops, where level 1 ran the
 start table 3--5 % and the closing pass 10--14 % slower (one device, 4 096 actuations): it keeps
