@@ -216,14 +216,19 @@ def grid_size(num_tubes: int) -> int:
     return {1: 1, 2: 32, 3: 12, 4: 8}.get(num_tubes, 5)
 
 
+def _order_key(values):
+    """`values` with NaN and $+\\infty$ taken as the largest finite number, so that an index
+    set to $+\\infty$ (taken) sorts after every entry not yet taken."""
+    big = jnp.finfo(values.dtype).max
+    return jnp.where(jnp.isnan(values) | (values > big), big, values)
+
+
 def smallest(values, count: int):
     """The indices of the `count` smallest of the 1-D `values`, in the order of a stable
     `jnp.argsort(values)[:count]` (NaN taken as $+\\infty$). By `count` passes of argmin:
     XLA's CPU sort calls a comparator per comparison, which made `argsort` on the grid's
     144 points a third of a batched paper-robot solve."""
-    big = jnp.finfo(values.dtype).max
-    # Below +inf, so that an index already taken (set to +inf) is never taken again.
-    key = jnp.where(jnp.isnan(values) | (values > big), big, values)
+    key = _order_key(values)
 
     # A loop, not `count` unrolled passes: XLA:CPU compiles a small loop as one kernel
     # where `enable_loop_kernels` lets it, and runs each unrolled pass as kernels of its own.
@@ -234,6 +239,76 @@ def smallest(values, count: int):
 
     picked = jnp.zeros(count, jnp.int32)
     return jax.lax.fori_loop(0, count, take, (key, picked))[1]
+
+
+def stable_order(values):
+    """`jnp.argsort(values, stable=True)` along the last axis (NaN taken as $+\\infty$) for a
+    short axis, by ranks: entry $i$ goes to place $r_i = \\#\\{j : v_j < v_i$ or
+    ($v_j = v_i$ and $j < i$)$\\}$. Elementwise work on $m^2$ pairs, where XLA's CPU sort
+    calls a comparator per comparison and `m` passes of argmin are `m` reductions."""
+    key = _order_key(values)
+    m = key.shape[-1]
+    # Pairs (i, j) on the last two axes, every operand of the same rank.
+    lead = (1,) * (key.ndim - 1)
+    i, j = jnp.arange(m).reshape(lead + (m, 1)), jnp.arange(m).reshape(lead + (1, m))
+    mine, other = key[..., :, None], key[..., None, :]
+    rank = jnp.sum((other < mine) | ((other == mine) & (j < i)), axis=-1)
+    # The inverse permutation of the ranks, as a one-hot sum (no scatter): place r holds
+    # the i whose rank is r.
+    return jnp.sum(jnp.where(rank[..., :, None] == j, i, 0), axis=-2)
+
+
+#: [`grid_minima`][] gathers up to `CAPACITY * count` minima per row before it falls back to
+#: argmin passes: the paper robot's 144-point grid has up to 9 (8 picked), in about half its
+#: blocks of 128 configurations.
+CAPACITY = 2
+
+
+def grid_minima(values, count: int):
+    r"""The `count` smallest finite entries of `values` (`(..., G)`, $+\infty$ where a grid
+    point is not a local minimum) along the last axis, lowest first, ties by index.
+
+    Returns `(pick, real)`: `(..., count)` indices and whether each is a finite entry (the
+    picks after the last finite one are fillers, never real).
+
+    Where no row has more than `CAPACITY * count` finite entries (the benchmark robots'
+    grids, always) they are gathered in index order by their running count and put in
+    order by [`stable_order`][]; otherwise the picks are `count` passes of argmin
+    ([`smallest`][]). The picks that are real are the same either way (those of a stable
+    argsort). Measured on 128 rows of 144 points with two or three finite entries: 1.3 us
+    per row instead of 4.1. The choice is one `lax.cond` for all rows, so pass a whole
+    block of rows at once."""
+    key = _order_key(values)
+    big = jnp.finfo(key.dtype).max
+    finite = key < big
+    shape, G = key.shape[:-1], key.shape[-1]
+    count = min(count, G)
+    slots = min(CAPACITY * count, G)
+    rows = finite.reshape(-1, G)
+
+    def few(key):
+        # The s-th finite entry of a row goes to slot s; the other slots keep index 0.
+        slot = jnp.where(rows, jnp.cumsum(rows, axis=-1) - 1, slots)
+        gather = lambda s: jnp.zeros(slots, jnp.int32).at[s].set(  # noqa: E731
+            jnp.arange(G, dtype=jnp.int32), mode="drop"
+        )
+        pick = jax.vmap(gather)(slot)
+        real = jnp.arange(slots)[None, :] < jnp.sum(rows, axis=-1, keepdims=True)
+        flat = key.reshape(-1, G)
+        order = stable_order(jnp.where(real, jnp.take_along_axis(flat, pick, -1), jnp.inf))
+        order = order[:, :count]
+        pick = jnp.take_along_axis(pick, order, -1)
+        return pick.reshape(shape + (count,)), jnp.take_along_axis(real, order, -1).reshape(
+            shape + (count,)
+        )
+
+    def many(key):
+        pick = jax.vmap(lambda row: smallest(row, count))(key.reshape(-1, G))
+        return pick.reshape(shape + (count,)), jnp.take_along_axis(rows, pick, -1).reshape(
+            shape + (count,)
+        )
+
+    return jax.lax.cond(jnp.all(jnp.sum(rows, axis=-1) <= slots), few, many, key)
 
 
 def _lumped_terms(P, Q, phi0, spring, d):
@@ -272,13 +347,13 @@ def lumped_newton(P, Q, phi0, spring, lipschitz, d, iterations: int = 12):
     return jax.lax.scan(newton, list(d), None, length=iterations)[0]
 
 
-def lumped_setup(field, rotation, P, Q, count: int):
-    r"""The lumped search of one configuration up to its Newton steps.
+def lumped_grid(field, rotation, P, Q):
+    r"""The lumped energy $E_L$ of one configuration on its grid.
 
-    Returns `(phi0, spring, lipschitz, starts, real)`: $\phi^0$, the springs' stiffnesses
-    $G_iJ_i/\ell_i$ (`(n,)`), the bound of [`lumped_newton`][], the `(2 count, n)` offsets
-    to start Newton from (the grid's discrete local minima, lowest first) and `(2 count,)`
-    which of them are such minima (the rows after the last are fillers, never minima)."""
+    Returns `(phi0, spring, lipschitz, grid, key)`: $\phi^0$, the springs' stiffnesses
+    $G_iJ_i/\ell_i$ (`(n,)`), the bound of [`lumped_newton`][], the `(G, n)` offsets from
+    $\phi^0$ of the grid's points and `(G,)` $E_L$ at the grid's discrete local minima
+    (periodic neighbours), $+\infty$ elsewhere."""
     n = field.n
     phi0 = actuator_angles(field, rotation)
     dtype = phi0.dtype
@@ -287,14 +362,14 @@ def lumped_setup(field, rotation, P, Q, count: int):
     rho = jnp.sqrt(P**2 + Q**2) * (1.0 - jnp.eye(n, dtype=dtype))
     lipschitz = jnp.max(spring) + 2.0 * jnp.max(jnp.sum(rho, axis=1))
     # The lumped energy on a grid of relative angles (tube 1 at phi^0); Newton runs only
-    # from the grid's discrete local minima (periodic neighbours), lowest first.
+    # from the grid's discrete local minima, lowest first.
     # The bending energy depends on the relative angles only, so each grid point gets the
     # common rotation that minimises the springs' energy exactly.
     per = grid_size(n)
     relative = relative_grid(n, per)
     grid = jnp.asarray(relative, dtype)
     grid = grid - (grid @ spring / jnp.sum(spring))[:, None]
-    # Stored once: the neighbour tests and the picks below read every point several times.
+    # Stored once: the neighbour tests and the picks read every point several times.
     on_grid = computed_once(
         grid_bending_energy(P, Q, phi0, relative)
         + sum(0.5 * spring[i] * grid[:, i] ** 2 for i in range(n))
@@ -308,9 +383,22 @@ def lumped_setup(field, rotation, P, Q, count: int):
         lowest = lowest.reshape(-1)
     else:
         lowest = jnp.ones(1, bool)
+    return phi0, spring, lipschitz, grid, jnp.where(lowest, on_grid, jnp.inf)
+
+
+def lumped_setup(field, rotation, P, Q, count: int):
+    r"""The lumped search of one configuration up to its Newton steps.
+
+    Returns `(phi0, spring, lipschitz, starts, real)`: as [`lumped_grid`][], then the
+    `(2 count, n)` offsets to start Newton from (the grid's discrete local minima, lowest
+    first) and `(2 count,)` which of them are such minima (the rows after the last are
+    fillers, never minima). For a block of configurations, [`start_tables`][] picks with
+    [`grid_minima`][] instead (the same real rows)."""
+    phi0, spring, lipschitz, grid, key = lumped_grid(field, rotation, P, Q)
     # Twice as many as wanted: two grid minima may lead to one minimum.
-    pick = smallest(jnp.where(lowest, on_grid, jnp.inf), min(2 * count, grid.shape[0]))
-    return phi0, spring, lipschitz, grid[pick], lowest[pick]
+    pick = smallest(key, min(2 * count, grid.shape[0]))
+    real = _order_key(key)[pick] < jnp.finfo(key.dtype).max
+    return phi0, spring, lipschitz, grid[pick], real
 
 
 def lumped_select(P, Q, phi0, spring, real, ends, count: int):
@@ -322,7 +410,7 @@ def lumped_select(P, Q, phi0, spring, real, ends, count: int):
     scale = jnp.max(spring)
     settled = jnp.max(jnp.abs(jnp.stack(g)), axis=0) < 1e-6 * scale
     minimum = real & (smallest_pivot(H) > 0) & settled
-    order = smallest(jnp.where(minimum, energies, jnp.inf), ends.shape[0])
+    order = stable_order(jnp.where(minimum, energies, jnp.inf))
     ends, minimum = ends[order], minimum[order]
     # A minimum is new unless an earlier (lower) one lies within 0.05 rad of it.
     distance = jnp.max(jnp.abs(ends[:, None, :] - ends[None, :, :]), axis=-1)
@@ -506,9 +594,12 @@ def start_tables(
     def setup(e):
         field, rotation, secs = problem(e)
         P, Q = coefficients(field, secs, integrator, substeps, active)
-        return (P, Q) + lumped_setup(field, rotation, P, Q, count)
+        return (P, Q) + lumped_grid(field, rotation, P, Q)
 
-    P, Q, phi0, spring, lipschitz, starts, real = jax.vmap(setup)(configs)
+    P, Q, phi0, spring, lipschitz, grid, key = jax.vmap(setup)(configs)
+    # The block's picks at once (one branch for the whole block).
+    pick, real = grid_minima(key, 2 * count)
+    starts = jnp.take_along_axis(grid, pick[..., None], axis=1)
     ends = lumped_newton_compacted(P, Q, phi0, spring, lipschitz, starts, real)
 
     def finish(e, P, Q, phi0, spring, real, ends):

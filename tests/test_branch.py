@@ -138,6 +138,32 @@ def test_the_start_search_picks_in_stable_argsort_order():
     np.testing.assert_array_equal(np.asarray(smallest(jnp.asarray(few), 6)), [4, 0, 1, 2, 3, 5])
 
 
+def test_the_block_pick_and_the_rank_order_are_a_stable_argsort():
+    from cannula_jax._guess import grid_minima, stable_order
+
+    rng = np.random.default_rng(4)
+    values = np.round(rng.normal(size=(6, 40)), 1)  # ties
+    values[rng.random(values.shape) < 0.8] = np.inf  # most points are not minima
+    values[0, 5] = np.nan
+    values[1, :] = np.inf  # no minimum at all
+    values[2, :30] = np.round(rng.normal(size=30), 1)  # more minima than the gathering takes
+    stable = np.argsort(np.where(np.isnan(values), np.inf, values), axis=1, kind="stable")
+    np.testing.assert_array_equal(np.asarray(stable_order(jnp.asarray(values))), stable)
+    for rows in (values, values[3:]):  # with a row of 30 minima, and without
+        pick, real = jax.jit(lambda v: grid_minima(v, 8))(jnp.asarray(rows))
+        pick, real = np.asarray(pick), np.asarray(real)
+        expected = np.argsort(np.where(np.isnan(rows), np.inf, rows), axis=1, kind="stable")
+        finite = np.isfinite(rows).sum(axis=1)
+        np.testing.assert_array_equal(real, np.arange(8)[None, :] < finite[:, None])
+        # The real picks are those of the stable argsort; the fillers are never real.
+        np.testing.assert_array_equal(np.where(real, pick, -1), np.where(real, expected[:, :8], -1))
+    # The argmin branch (a row over the gathering's 16 slots), then the gathering branch,
+    # with rows of more than the 8 picks.
+    assert (np.isfinite(values).sum(axis=1) > 16).any()
+    finite = np.isfinite(values[3:]).sum(axis=1)
+    assert (finite <= 16).all() and (finite > 8).any()
+
+
 def test_computed_once_is_the_identity_under_jit_vmap_and_jvp():
     from cannula_jax._compile import computed_once
 
