@@ -289,9 +289,12 @@ def grid_minima(values, count: int):
     def few(key):
         # The s-th finite entry of a row goes to slot s; the other slots keep index 0.
         slot = jnp.where(rows, jnp.cumsum(rows, axis=-1) - 1, slots)
-        gather = lambda s: jnp.zeros(slots, jnp.int32).at[s].set(  # noqa: E731
-            jnp.arange(G, dtype=jnp.int32), mode="drop"
-        )
+
+        def gather(s):
+            return (
+                jnp.zeros(slots, jnp.int32).at[s].set(jnp.arange(G, dtype=jnp.int32), mode="drop")
+            )
+
         pick = jax.vmap(gather)(slot)
         real = jnp.arange(slots)[None, :] < jnp.sum(rows, axis=-1, keepdims=True)
         flat = key.reshape(-1, G)
