@@ -181,6 +181,10 @@ class FixedSteps(AbstractIntegrator):
       by one extra step off the trajectory) and the stability test observes every step's
       end. A tube's whole quarter-circle arc reaches the cap (6 equal steps, as before).
       False gives every section $6m$ steps (the rule before 2026-12-17).
+    - `refine`: a factor on every section's step count under the per-section rule (static,
+      default 1): with 2, each section gets exactly twice its steps, the step doubling of
+      the error estimate (`Solution.error_estimate`). Ignored with `steps` or
+      `per_section=False`.
     - `stored_stages`: store each stage's derivative once where it is computed (a loop
       boundary, `_compile.computed_once`) instead of leaving XLA:CPU to fuse its producer
       into every stage that reads it, which recomputes it there. The values are the same.
@@ -193,6 +197,7 @@ class FixedSteps(AbstractIntegrator):
     steps: int | None = eqx.field(static=True, default=None)
     stored_stages: bool = eqx.field(static=True, default=False)
     per_section: bool = eqx.field(static=True, default=True)
+    refine: int = eqx.field(static=True, default=1)
 
     def __check_init__(self):
         if not isinstance(self.solver, diffrax.AbstractERK):
@@ -202,6 +207,8 @@ class FixedSteps(AbstractIntegrator):
             )
         if self.steps is not None and int(self.steps) < 1:
             raise ValueError(f"FixedSteps: `steps` must be >= 1; got {self.steps}.")
+        if int(self.refine) < 1:
+            raise ValueError(f"FixedSteps: `refine` must be >= 1; got {self.refine}.")
 
     @property
     def points_per_section(self) -> int:
@@ -226,7 +233,8 @@ class FixedSteps(AbstractIntegrator):
         length = section.upper - section.lower
         rate = jnp.max(section.present * section.rate)
         cap = self.points_per_section * jnp.asarray(substeps, length.dtype)
-        return jnp.clip(SECTION_STEPS_PER_RADIAN * length * rate, SECTION_MIN_STEPS, cap)
+        steps = jnp.clip(SECTION_STEPS_PER_RADIAN * length * rate, SECTION_MIN_STEPS, cap)
+        return steps if self.refine == 1 else self.refine * steps
 
     def integrate_section(
         self,
@@ -310,7 +318,7 @@ class FixedSteps(AbstractIntegrator):
         n = jnp.ceil(nu).astype(jnp.int32)
         h = 1.0 / nu
         last_h = 1.0 - (n - 1).astype(dtype) * h
-        per_point = substeps if isinstance(substeps, int) else self.max_substeps
+        per_point = self.refine * (substeps if isinstance(substeps, int) else self.max_substeps)
 
         def advance(k, carry):
             y, acc = carry

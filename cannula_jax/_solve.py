@@ -350,9 +350,13 @@ def _error_estimate(field, rotation, x, secs, integrator, substeps, tip, jacobia
     field, rotation, x, secs, tip, jacobian = jax.lax.stop_gradient(
         (field, rotation, x, secs, tip, jacobian)
     )
-    # The finer discretisation is uniform: twice the largest step count of any section, so
-    # at least twice the steps on each (a per-section rule allocates fewer to some).
-    if isinstance(substeps, int):
+    if integrator.per_section and integrator.steps is None:
+        # Exactly twice the steps on every section: each section's error falls by 2^q. (A
+        # uniform finer pass, twice the largest count on every section, took 2.7x the
+        # steps on the four-tube robot: 0.4 ms of its 1.5 ms default solve.)
+        fine = dataclasses.replace(integrator, refine=2 * integrator.refine)
+        fine_substeps = substeps
+    elif isinstance(substeps, int):
         # Twice the steps as twice the points of one step each (nothing is saved here):
         # a loop of substeps inside each interval would copy the whole state per step.
         steps = 2 * integrator.points_per_section * substeps

@@ -81,3 +81,9 @@ def test_non_convergence_raises_or_is_flagged(paper_robot):
     assert sol.result == cj.RESULTS.nonlinear_max_steps_reached
     assert np.all(np.isnan(np.asarray(sol.position)))
     assert np.all(np.isnan(np.asarray(sol.base_torque)))
+
+
+@pytest.mark.parametrize("kwargs, field", [({"steps": 0}, "steps"), ({"refine": 0}, "refine")])
+def test_fixed_steps_counts_must_be_positive(kwargs, field):
+    with pytest.raises(ValueError, match=f"`{field}` must be >= 1"):
+        cj.FixedSteps(**kwargs)
