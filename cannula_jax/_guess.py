@@ -68,7 +68,7 @@ import numpy as np
 from ._compile import computed_once
 from ._integrator import FixedSteps, integrate
 from ._loads import combined_force
-from ._shooting import base_twist, chord_step, eliminate, newton_step, smallest_pivot
+from ._shooting import base_twist, chord_step, newton_step, smallest_pivot
 from ._vector_field import State
 
 #: The share of a tube's length beyond s = 0 that its lumped torsion spring counts.
@@ -340,8 +340,10 @@ def lumped_newton(P, Q, phi0, spring, lipschitz, d, iterations: int = 12):
         entries = jnp.broadcast_arrays(*g, *[entry for row in H for entry in row])
         flat = computed_once(jnp.stack(entries))
         g, H = [flat[i] for i in R], [[flat[n + i * n + k] for k in R] for i in R]
-        step, _ = eliminate(H, g)
-        ok = smallest_pivot(H) > 0
+        # The step is taken only where the Hessian is positive definite, which the same
+        # elimination (without pivoting) tells.
+        pivot, step = smallest_pivot(H, g)
+        ok = pivot > 0
         for value in step:
             ok = ok & jnp.isfinite(value)
         step = [jnp.where(ok, st, gi / lipschitz) for st, gi in zip(step, g)]

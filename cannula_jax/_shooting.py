@@ -440,21 +440,34 @@ def boundary_form(field: Field, y: State, T: State, jacobian):
     return 0.5 * (H + H.T)
 
 
-def smallest_pivot(a):
+def smallest_pivot(a, rhs=None):
     """The smallest pivot of $LDL^\top$ without pivoting of a small symmetric matrix
     given as nested lists (of scalars, or of arrays of one shape: elementwise): positive
-    iff the matrix is positive definite (the pivots are the ratios of its leading minors)."""
+    iff the matrix is positive definite (the pivots are the ratios of its leading minors).
+
+    With `rhs` (a list), also the solution of $a x = $ `rhs` by the same elimination:
+    `(smallest, x)`, meaningful where the matrix is positive definite (where no pivoting
+    is needed), in about half the operations of [`eliminate`][] and its pivot search."""
     a = [list(row) for row in a]
+    b = None if rhs is None else list(rhs)
     k = len(a)
     smallest = a[0][0]
+    safe = []
     for j in range(k):
         pivot = a[j][j]
         smallest = jnp.minimum(smallest, pivot)
-        safe = jnp.where(jnp.abs(pivot) > 1e-300, pivot, 1e-300)
+        safe.append(jnp.where(jnp.abs(pivot) > 1e-300, pivot, 1e-300))
         for i in range(j + 1, k):
-            factor = a[i][j] / safe
+            factor = a[i][j] / safe[j]
             a[i] = [a[i][m] - factor * a[j][m] for m in range(k)]
-    return smallest
+            if b is not None:
+                b[i] = b[i] - factor * b[j]
+    if b is None:
+        return smallest
+    x = [None] * k
+    for j in reversed(range(k)):
+        x[j] = (b[j] - sum(a[j][m] * x[m] for m in range(j + 1, k))) / safe[j]
+    return smallest, x
 
 
 def boundary_form_pivot(field: Field, y: State, T: State, jacobian):
