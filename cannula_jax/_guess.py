@@ -271,13 +271,13 @@ def grid_minima(values, count: int):
     Returns `(pick, real)`: `(..., count)` indices and whether each is a finite entry (the
     picks after the last finite one are fillers, never real).
 
-    Where no row has more than `CAPACITY * count` finite entries (the benchmark robots'
-    grids, always) they are gathered in index order by their running count and put in
-    order by [`stable_order`][]; otherwise the picks are `count` passes of argmin
-    ([`smallest`][]). The picks that are real are the same either way (those of a stable
-    argsort). Measured on 128 rows of 144 points with two or three finite entries: 1.3 us
-    per row instead of 4.1. The choice is one `lax.cond` for all rows, so pass a whole
-    block of rows at once."""
+    Where no row has more than `CAPACITY * count` finite entries (every block of the
+    benchmark robots' grids measured, 4 096 actuations each) they are gathered in index
+    order by their running count and put in order by [`stable_order`][]; otherwise the
+    picks are `count` passes of argmin ([`smallest`][]). The picks that are real are the
+    same either way (those of a stable argsort). Measured on 128 rows of 144 points with
+    two or three finite entries: 1.3 us per row instead of 4.1. The choice is one
+    `lax.cond` for all rows, so pass a whole block of rows at once."""
     key = _order_key(values)
     big = jnp.finfo(key.dtype).max
     finite = key < big

@@ -447,7 +447,7 @@ def smallest_pivot(a, rhs=None):
 
     With `rhs` (a list), also the solution of $a x = $ `rhs` by the same elimination:
     `(smallest, x)`, meaningful where the matrix is positive definite (where no pivoting
-    is needed), in about half the operations of [`eliminate`][] and its pivot search."""
+    is needed): one elimination instead of this one and [`eliminate`][]'s pivoted one."""
     a = [list(row) for row in a]
     b = None if rhs is None else list(rhs)
     k = len(a)

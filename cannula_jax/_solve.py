@@ -353,7 +353,8 @@ def _error_estimate(field, rotation, x, secs, integrator, substeps, tip, jacobia
     if integrator.per_section and integrator.steps is None:
         # Exactly twice the steps on every section: each section's error falls by 2^q. (A
         # uniform finer pass, twice the largest count on every section, took 2.7x the
-        # steps on the four-tube robot: 0.4 ms of its 1.5 ms default solve.)
+        # steps on the four-tube robot, whose default solve took 1.58 ms with it and 1.44
+        # ms with this, in turn in one process.)
         fine = dataclasses.replace(integrator, refine=2 * integrator.refine)
         fine_substeps = substeps
     elif isinstance(substeps, int):
