@@ -402,7 +402,7 @@ def lumped_setup(field, rotation, P, Q, count: int):
     phi0, spring, lipschitz, grid, key = lumped_grid(field, rotation, P, Q)
     # Twice as many as wanted: two grid minima may lead to one minimum.
     pick = smallest(key, min(2 * count, grid.shape[0]))
-    real = _order_key(key)[pick] < jnp.finfo(key.dtype).max
+    real = key[pick] < jnp.finfo(key.dtype).max  # not +inf (no minimum) or NaN
     return phi0, spring, lipschitz, grid[pick], real
 
 

@@ -233,8 +233,9 @@ class FixedSteps(AbstractIntegrator):
         length = section.upper - section.lower
         rate = jnp.max(section.present * section.rate)
         cap = self.points_per_section * jnp.asarray(substeps, length.dtype)
-        steps = jnp.clip(SECTION_STEPS_PER_RADIAN * length * rate, SECTION_MIN_STEPS, cap)
-        return steps if self.refine == 1 else self.refine * steps
+        return self.refine * jnp.clip(
+            SECTION_STEPS_PER_RADIAN * length * rate, SECTION_MIN_STEPS, cap
+        )
 
     def integrate_section(
         self,
