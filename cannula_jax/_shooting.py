@@ -41,9 +41,11 @@ equations, the field's own linearisation (`jax.linearize`) applied to the tangen
 $\partial y/\partial x_j$: the exact derivative of the discrete integration. `newton_step`
 takes one undamped Newton step (that of `optimistix.Newton`) and also returns the focal
 determinant's minimum (the stability margin at the iterate) and the energy, so a search
-over starts knows both without another pass. The derivatives of the root with respect to
-the design, the actuation and the loads come from the implicit function theorem on $c$
-(optimistix's implicit adjoint, in `_solve`).
+over starts knows both without another pass. Without loads the net torque is a first
+integral, so on robots of two or three tubes the step integrates $n - 1$ tangents instead
+of $n$ (`torque_free_directions`; the same steps and roots). The derivatives of the root
+with respect to the design, the actuation and the loads come from the implicit function
+theorem on $c$ (optimistix's implicit adjoint, in `_solve`).
 """
 
 import itertools
@@ -314,6 +316,7 @@ def shoot(
     energy: bool = False,
     save: bool = False,
     form: bool = True,
+    reduced: bool = False,
     active=None,
     differentiable: bool = True,
 ) -> Shot:
@@ -323,6 +326,12 @@ def shoot(
     tip conditions' Jacobian) and the focal determinant's minimum along $s$ (`margin`,
     1 at $s = 0$; see `_stability`); with `kinematic_tangents` the tangents include the
     frame and position (so `Shot.tangents.position` is $\partial p(\ell)/\partial x$).
+
+    With `reduced` (Newton's passes; unloaded robots of two or three tubes) the tangents
+    are taken along the $n - 1$ [`torque_free_directions`][] only: the margin is the same
+    focal determinant, `Shot.jacobian` is [`completed_jacobian`][]'s $\hat J$,
+    `Shot.tangents` holds the $n - 1$ tangents, and the boundary form is that of those
+    directions (a negative eigenvalue there is one of the whole form).
     """
     loaded = field.loaded
     kinematic_tangents = kinematic_tangents and kinematics
@@ -349,21 +358,36 @@ def shoot(
 
     part = lambda y: _shooting_part(y, kinematic_tangents)  # noqa: E731
     y0, start_linear = jax.linearize(start, x)
-    # The tangents in the k unit directions, stacked along a leading axis: the linearised
-    # field is applied to all of them at once (as jax.jacfwd does), the primal once.
-    T0 = jax.vmap(lambda u: part(start_linear(u)))(jnp.eye(k, dtype=x.dtype))
+    # Without loads, n - 1 torque-free directions give the whole Jacobian and the focal
+    # determinant (see `torque_free_directions`); measured per Newton step of 128 lanes on
+    # one core (AVX-512, jax 0.10.2): two tubes 4.7 -> 3.0 us, three (paper / staggered)
+    # 10.6 -> 8.2 / 19.6 -> 15.0 us, but four 21.5 -> 25.6 us (the best layout of each), so
+    # it is used up to three tubes.
+    reduce = reduced and not loaded and not kinematic_tangents and 2 <= k <= _MOST_REDUCED
+    directions = torque_free_directions(field) if reduce else jnp.eye(k, dtype=x.dtype)
+    # The tangents stacked along one axis, so that the linearised field is applied to all
+    # of them at once (as jax.jacfwd does), the primal once. Under `vmap` over lanes
+    # XLA:CPU runs `(lanes, k, n)` tangents (the axis first) faster with one or two
+    # directions and `(lanes, n, k)` (last) with more: four tubes 25.5 -> 21.5 us per
+    # Newton step, the loaded batch 1.00x / 1.03x / 1.12x (paper / staggered / helical).
+    axis = 0 if reduce else -1
+    T0 = jax.vmap(lambda u: part(start_linear(u)), out_axes=axis)(directions)
 
     def variational(s, yT, section):
         y, T = yT
         dy, linear = jax.linearize(lambda q: field(s, _join(q, y), section), part(y))
         # Only the chosen part of each tangent's derivative is kept: XLA drops the rest.
-        return dy, jax.vmap(lambda t: part(linear(t)))(T)
+        return dy, jax.vmap(lambda t: part(linear(t)), in_axes=axis, out_axes=axis)(T)
 
-    def jacobian_of(T):
-        return jax.vmap(lambda t: conditions(field, t))(T).T  # rows: conditions
+    def transposed(T):
+        """`(directions, conditions)`: row j is the tip conditions of tangent j."""
+        return jax.vmap(lambda t: conditions(field, t), in_axes=axis)(T)
 
     def observe(yT, margin):
-        return jnp.minimum(margin, det(_rows(jacobian_of(yT[1]))))
+        # det J = det J^T, read from the rows as they come (no transpose in the loop);
+        # reduced, the conditions of the first n - 1 tubes.
+        rows = transposed(yT[1])
+        return jnp.minimum(margin, det(_rows(rows[:, :-1] if reduce else rows)))
 
     (y1, T1), ys, margin = integrate(
         integrator,
@@ -378,7 +402,8 @@ def shoot(
         active=active,
         differentiable=differentiable,
     )
-    jacobian = jacobian_of(T1)
+    jacobian = transposed(T1).T  # rows: conditions; reduced, (n, n - 1)
+    T1 = jax.tree.map(lambda v: jnp.moveaxis(v, axis, 0), T1)
     # The focal determinant keeps its sign through an even number of focal points at
     # once (a round column buckles in two planes together); the boundary form sees them.
     # A world-fixed tip moment is not conservative in three dimensions (no potential whose
@@ -391,6 +416,8 @@ def shoot(
         if loaded and field.loads.tip_moment is not None:
             override = override & jnp.all(field.loads.tip_moment == 0)
         margin = jnp.where(override, form, margin)
+    if reduce:
+        jacobian = completed_jacobian(field, jacobian)
     return Shot(
         end=y1,
         jacobian=jacobian,
@@ -398,6 +425,53 @@ def shoot(
         saved=ys,
         tangents=T1,
     )
+
+
+#: The most tubes for which the Newton pass integrates n - 1 tangents instead of n.
+_MOST_REDUCED = 3
+
+
+def torque_free_directions(field: Field):
+    r"""`(n - 1, n)`: the directions $v_j = e_j - (G_jJ_j/G_nJ_n)\,e_n$, $j < n$, of the
+    unknowns $\zeta$ that keep the net base torque $\sigma = \sum_i G_iJ_i\zeta_i$.
+
+    **Why they suffice without loads.** The bending moment is invariant under a common
+    rotation of the tubes, so $\sum_i w_iu_{iy} = -M_x\sum_i w_i\sin\psi_i + M_y\sum_i
+    w_i\cos\psi_i = 0$ and the torsion equations conserve $\sum_i m_i$ (a linear first
+    integral, which every Runge--Kutta scheme conserves exactly). With $r = m/GJ$ the tip
+    conditions, $\sum_i G_iJ_i\,r_i(s) = \sigma$ at every $s$, so $GJ^\top J(s) =
+    GJ^\top$ for the Jacobian $J(s) = \partial r(s)/\partial\zeta$. In the basis $P =
+    [v_1, \dots, v_{n-1}, e_n]$ (unit determinant) the row combination $GJ^\top/G_nJ_n$
+    turns $JP$ block-triangular, and
+
+    $$\det J(s) = \det\big[(JV)_{i<n}\big],$$
+
+    the focal determinant of `_stability` from the first $n - 1$ conditions along the
+    $n - 1$ directions alone. Newton's step follows from the same rows (see
+    [`completed_jacobian`][])."""
+    GJ = field.GJ
+    n = GJ.shape[0]
+    return jnp.eye(n, dtype=GJ.dtype)[:-1].at[:, -1].set(-GJ[:-1] / GJ[-1])
+
+
+def completed_jacobian(field: Field, reduced):
+    r"""An `(n, n)` stand-in $\hat J$ for the Jacobian, from $JV$ (`reduced`, `(n, n - 1)`,
+    the tip conditions along [`torque_free_directions`][]): $\hat J = [JV \mid e_n]\,P^{-1}$,
+    i.e. $J$ on the torque-free directions and $e_n$ in place of $Je_n$.
+
+    It keeps what the shooting reads of $J$: $\det\hat J = \det J$, and $GJ^\top\hat J =
+    GJ^\top$, so the Newton step $\hat J^{-1}r$ first sets the net torque to zero exactly
+    (the conditions are linear in it) and then takes Newton's step within the plane
+    $\sigma = 0$, where every root lies; from an iterate on that plane (the lumped starts
+    are on it, $\sum_i\partial E_b/\partial\phi_i = 0$) it is Newton's step itself. The
+    unrolled eliminations of the chord steps and the error estimate take it as they would
+    take $J$."""
+    GJ = field.GJ
+    n = GJ.shape[0]
+    # P^{-1} = I - e_n w^T with w = (-GJ_j / GJ_n, 0): only the last row changes.
+    last = jnp.concatenate([reduced[-1] + GJ[:-1] / GJ[-1], jnp.ones((1,), reduced.dtype)])
+    upper = jnp.concatenate([reduced[:-1], jnp.zeros((n - 1, 1), reduced.dtype)], axis=1)
+    return jnp.concatenate([upper, last[None]], axis=0)
 
 
 #: How negative the normalised boundary form's smallest pivot must be to override the
@@ -528,6 +602,7 @@ def newton_step(
         # Without loads the boundary form costs nothing extra; with them it would need
         # the frame's tangents on every step of the search (see `shoot`).
         form=energy and not field.loaded,
+        reduced=True,
         active=active,
         differentiable=False,
     )

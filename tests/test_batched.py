@@ -171,6 +171,49 @@ def test_variational_jacobian_is_the_derivative_of_the_tip_conditions(test_robot
         assert_close("jacobian", J, jax.jacfwd(conditions)(x), atol=1e-10, rtol=1e-9)
 
 
+def test_the_net_torque_is_a_first_integral_and_the_reduced_pass_keeps_margin_and_step(
+    test_robot,
+):
+    # Without loads sum_i m_i is conserved along s (common rotations leave the bending
+    # energy alone), so GJ^T J(s) = GJ^T, and the Newton passes' n - 1 torque-free
+    # tangents must give the full Jacobian's focal determinant (at every s, hence the
+    # same margin) and, from an iterate with zero net torque, the full Newton step.
+    from cannula_jax import _shooting, _vector_field
+
+    rotation = jnp.array([0.3, -1.2, 2.0])
+    translation = jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION)
+    secs = _shooting.stacked_sections(test_robot, translation)
+    integrator = cj.FixedSteps()
+    substeps = integrator.substeps(test_robot)
+    field = _vector_field.Field(test_robot, translation)
+    GJ = np.asarray(field.GJ)
+
+    def shot(x, reduced):
+        return _shooting.shoot(
+            field, rotation, x, secs, integrator, substeps, tangents=True, reduced=reduced
+        )
+
+    x = jnp.array([1.5, -0.7, 0.4])  # net torque far from zero
+    full, reduced = shot(x, False), shot(x, True)
+    J, J_hat = np.asarray(full.jacobian), np.asarray(reduced.jacobian)
+    net = GJ @ np.asarray(x)
+    assert_close("net torque at the tip", np.sum(full.end.torque), net, atol=0, rtol=1e-12)
+    assert_close("GJ^T J", GJ @ J, GJ, atol=0, rtol=1e-12)
+    assert reduced.tangents.torque.shape == (2, 3)
+    assert_close("margin", reduced.margin, full.margin, atol=0, rtol=1e-10)
+    assert_close("det", np.linalg.det(J_hat), np.linalg.det(J), atol=0, rtol=1e-10)
+    r = np.asarray(_shooting.conditions(field, full.end))
+    # From anywhere, the step lands on the plane of zero net torque.
+    assert abs(GJ @ (np.asarray(x) - np.linalg.solve(J_hat, r))) < 1e-12 * np.sum(GJ)
+    # From the plane, it is Newton's step.
+    on_plane = jnp.array([1.5, -0.7, -(GJ[0] * 1.5 - GJ[1] * 0.7) / GJ[2]])
+    full, reduced = shot(on_plane, False), shot(on_plane, True)
+    r = np.asarray(_shooting.conditions(field, full.end))
+    step_full = np.linalg.solve(np.asarray(full.jacobian), r)
+    step = np.linalg.solve(np.asarray(reduced.jacobian), r)
+    assert_close("Newton step", step, step_full, atol=1e-12, rtol=1e-10)
+
+
 def test_rigid_guess_from_the_coefficient_matrices_is_the_rigid_integration(test_robot):
     # The rigid guess -grad E_b / GJ from P, Q must equal integrating the torsionally rigid
     # field's moments m_i' = -w_i u_iy along the rigid shape (exactly without torsion, to the
