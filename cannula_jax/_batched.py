@@ -39,6 +39,7 @@ from ._integrator import AbstractIntegrator, FixedSteps, static_substeps
 from ._loads import Loads, make_loads
 from ._robot import Robot
 from ._search import lanes as run_lanes
+from ._shooting import MOST_REDUCED_TUBES
 from ._solution import RESULTS
 from ._solve import (
     LOAD_STEPS,
@@ -248,6 +249,26 @@ def _solve_chunk(robot, rotations, translations, loads, guesses, real, integrato
     )
 
 
+def _default_lanes(platform: str, per_device: int, n: int, loaded: bool) -> int:
+    """Lanes per device: on a GPU the whole slice; on a CPU what was measured fastest on 2
+    cores (benchmarks/README.md, profile 18).
+
+    - Unloaded, the lanes' tail (the last configurations of a slice, finished in a loop an
+      eighth as wide, `_search`) is short: 8 configurations per lane run faster than 32
+      (2 000 actuations: 1.13x / 1.20x / 1.13x, paper / staggered / helical robot).
+    - Unloaded robots of up to three tubes integrate two tangents per Newton step (`_shooting.
+      torque_free_directions`) and run best at 256 lanes (1e4 actuations: 1.05x and 1.07x
+      against 128); four tubes' wider state runs best at 128 (0.87x at 256).
+    - Under loads a few configurations need the load continuation (tens of Newton steps
+      each), so a slice keeps 32 configurations per lane (62 against 128 lanes at 4 000
+      actuations under the benchmarks' tip force: 1.14x / 1.08x / 1.18x), at most 128."""
+    if platform != "cpu":
+        return per_device
+    if loaded:
+        return min(128, max(16, per_device // 32))
+    return min(256 if n <= MOST_REDUCED_TUBES else 128, max(16, per_device // 8))
+
+
 def _place(tree, sharding):
     if sharding is None:
         return tree
@@ -311,8 +332,9 @@ def solve_batch(
       per start).
     - `chunk_size`: configurations per compiled call (memory stays bounded by it; the
       last chunk is padded, so one compilation serves every batch size).
-    - `lanes`: configurations in flight at once per device (default on a CPU: a 32nd of
-      the slice, between 16 and 128; the whole slice on an accelerator).
+    - `lanes`: configurations in flight at once per device (default on a CPU: an eighth
+      of the slice, between 16 and 256 for up to three tubes and 128 for more; under loads
+      a 32nd, at most 128; the whole slice on an accelerator).
     - `devices`: devices to split each chunk over (`jax.shard_map` on a 1-D mesh: each
       device runs its own lanes on its slice); default all local devices of the default
       backend. `chunk_size` is rounded up to a multiple of their number.
@@ -390,10 +412,7 @@ def solve_batch(
     chunk = -(-chunk // len(devices)) * len(devices)
     per_device = chunk // len(devices)
     if lanes is None:
-        # Measured on 2 CPU cores (benchmarks/README.md): past ~128 lanes an iteration costs
-        # hardly less per lane, and a slice of fewer than ~32 configurations per lane spends
-        # much of its time waiting for its slowest one; a GPU wants them all.
-        lanes = min(128, max(16, per_device // 32)) if devices[0].platform == "cpu" else per_device
+        lanes = _default_lanes(devices[0].platform, per_device, n, loaded)
     lanes = int(min(per_device, lanes))
     options = (rtol, atol, int(max_steps), lanes, branch, static_substeps(integrator, robot))
     from tqdm.auto import tqdm

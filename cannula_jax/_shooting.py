@@ -363,7 +363,7 @@ def shoot(
     # one core (AVX-512, jax 0.10.2): two tubes 4.7 -> 3.0 us, three (paper / staggered)
     # 10.6 -> 8.2 / 19.6 -> 15.0 us, but four 21.5 -> 25.6 us (the best layout of each), so
     # it is used up to three tubes.
-    reduce = reduced and not loaded and not kinematic_tangents and 2 <= k <= _MOST_REDUCED
+    reduce = reduced and not loaded and not kinematic_tangents and 2 <= k <= MOST_REDUCED_TUBES
     directions = torque_free_directions(field) if reduce else jnp.eye(k, dtype=x.dtype)
     # The tangents stacked along one axis, so that the linearised field is applied to all
     # of them at once (as jax.jacfwd does), the primal once. Under `vmap` over lanes
@@ -428,7 +428,7 @@ def shoot(
 
 
 #: The most tubes for which the Newton pass integrates n - 1 tangents instead of n.
-_MOST_REDUCED = 3
+MOST_REDUCED_TUBES = 3
 
 
 def torque_free_directions(field: Field):
