@@ -256,9 +256,9 @@ def _default_lanes(platform: str, per_device: int, n: int, loaded: bool) -> int:
     - Unloaded, the lanes' tail (the last configurations of a slice, finished in a loop an
       eighth as wide, `_search`) is short: 8 configurations per lane run faster than 32
       (2 000 actuations: 1.13x / 1.20x / 1.13x, paper / staggered / helical robot).
-    - Unloaded robots of up to three tubes integrate two tangents per Newton step (`_shooting.
-      torque_free_directions`) and run best at 256 lanes (1e4 actuations: 1.05x and 1.07x
-      against 128); four tubes' wider state runs best at 128 (0.87x at 256).
+    - Unloaded robots of up to three tubes integrate at most two tangents per Newton step
+      (`_shooting.torque_free_directions`) and run best at 256 lanes (1e4 actuations: 1.06x
+      and 1.09x against 128); four tubes' wider state runs best at 128 (0.87x at 256).
     - Under loads a few configurations need the load continuation (tens of Newton steps
       each), so a slice keeps 32 configurations per lane (62 against 128 lanes at 4 000
       actuations under the benchmarks' tip force: 1.14x / 1.08x / 1.18x), at most 128."""

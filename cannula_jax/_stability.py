@@ -68,7 +68,11 @@ reported margin (from the pass at the root) reads both.
 **Where it is computed.** The Jacobi fields are the tangents of the variational
 equations that Newton's method integrates anyway (`_shooting.shoot`): the margin is folded
 over the saved points of that pass, so it costs nothing extra during a search and one
-pass with tangents at the root.
+pass with tangents at the root. On unloaded robots of two or three tubes those passes carry
+the $n - 1$ tangents that keep the net base torque (`_shooting.torque_free_directions`):
+the net torque is a first integral, so their first $n - 1$ conditions give the same
+$\mu(\ell)$, and the boundary form is read on those directions (its negative eigenvalues
+there are negative directions of $\delta^2E$ all the same).
 """
 
 import jax.numpy as jnp
