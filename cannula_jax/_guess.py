@@ -551,7 +551,7 @@ def coarse_polish(field, rotation, secs, x, integrator, active=None):
     def body(_, carry):
         y, ok, _, _ = carry
         new, _, finite, _, _, delta, jac = newton_step(
-            field, rotation, y, secs, coarse, 1, tol, tol, active, energy=False
+            field, rotation, y, secs, coarse, 1, tol, tol, active, energy=False, stack_last=True
         )
         # A step that is not finite makes the polish void: `x` is returned, not `new`.
         return new, ok & finite, relative(new, delta), jac

@@ -155,7 +155,9 @@ def lanes(
 
     def step_one(e, x, scale):
         field, rotation, secs = problem(e, scale)
-        return newton_step(field, rotation, x, secs, integrator, substeps, rtol, atol, active)
+        return newton_step(
+            field, rotation, x, secs, integrator, substeps, rtol, atol, active, stack_last=lanes > 1
+        )
 
     if lanes == 1:
         # One lane (`solve`): the step traced as it is, not through `vmap`'s batching,

@@ -317,6 +317,7 @@ def shoot(
     save: bool = False,
     form: bool = True,
     reduced: bool = False,
+    stack_last: bool = False,
     active=None,
     differentiable: bool = True,
 ) -> Shot:
@@ -366,11 +367,13 @@ def shoot(
     reduce = reduced and not loaded and not kinematic_tangents and 2 <= k <= MOST_REDUCED_TUBES
     directions = torque_free_directions(field) if reduce else jnp.eye(k, dtype=x.dtype)
     # The tangents stacked along one axis, so that the linearised field is applied to all
-    # of them at once (as jax.jacfwd does), the primal once. Under `vmap` over lanes
-    # XLA:CPU runs `(lanes, k, n)` tangents (the axis first) faster with one or two
-    # directions and `(lanes, n, k)` (last) with more: four tubes 25.5 -> 21.5 us per
-    # Newton step, the loaded batch 1.00x / 1.03x / 1.12x (paper / staggered / helical).
-    axis = 0 if reduce else -1
+    # of them at once (as jax.jacfwd does), the primal once. With `stack_last` (the lanes
+    # of `solve_batch`) the axis is last unless the pass is reduced: under `vmap` over
+    # lanes XLA:CPU runs `(lanes, k, n)` tangents faster with one or two directions and
+    # `(lanes, n, k)` with more (four tubes 25.5 -> 21.5 us per Newton step; the loaded
+    # batch 1.00x / 1.03x / 1.12x, paper / staggered / helical). A single solve runs as
+    # fast either way and compiles 0.1-1.7 s sooner with the axis first (four tubes).
+    axis = -1 if stack_last and not reduce else 0
     T0 = jax.vmap(lambda u: part(start_linear(u)), out_axes=axis)(directions)
 
     def variational(s, yT, section):
@@ -580,7 +583,18 @@ def chord_step(field, rotation, x, secs, integrator, substeps, jacobian, active=
 
 
 def newton_step(
-    field, rotation, x, secs, integrator, substeps, rtol, atol, active=None, *, energy=True
+    field,
+    rotation,
+    x,
+    secs,
+    integrator,
+    substeps,
+    rtol,
+    atol,
+    active=None,
+    *,
+    energy=True,
+    stack_last=False,
 ):
     """One undamped Newton step from `x`, without derivatives through it.
 
@@ -589,6 +603,7 @@ def newton_step(
     stability margin and potential energy (elastic minus the work of the forces) at `x`,
     the step, and the tip conditions' Jacobian at `x`. Without `energy`, the potential is
     `None` and the margin is the focal determinant's alone (no boundary form).
+    `stack_last`: the tangents' layout for many lanes under `vmap` (see `shoot`).
     """
     shot = shoot(
         field,
@@ -603,6 +618,7 @@ def newton_step(
         # the frame's tangents on every step of the search (see `shoot`).
         form=energy and not field.loaded,
         reduced=True,
+        stack_last=stack_last,
         active=active,
         differentiable=False,
     )
