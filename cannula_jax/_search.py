@@ -122,7 +122,7 @@ def lanes(
     the stability margin of the chosen root's last Newton step (at the iterate one step
     before it, which the acceptance rule puts within $10^4$ tolerances of the root; NaN
     where nothing converged) and, with `keep_jacobian`, that step's `(k, k)` Jacobian of
-    the tip conditions (the identity where nothing converged).
+    the tip conditions, as `newton_step` gives it (the identity where nothing converged).
     """
     N, K, k = table.shape
     dtype = table.dtype

@@ -601,8 +601,9 @@ def newton_step(
     Returns `(new, small, finite, margin, potential, delta, jacobian)`: the next iterate,
     whether the step was below the tolerance, whether everything stayed finite, the
     stability margin and potential energy (elastic minus the work of the forces) at `x`,
-    the step, and the tip conditions' Jacobian at `x`. Without `energy`, the potential is
-    `None` and the margin is the focal determinant's alone (no boundary form).
+    the step, and the tip conditions' Jacobian at `x` ([`completed_jacobian`][]'s stand-in
+    where the pass is reduced, see `shoot`). Without `energy`, the potential is `None` and
+    the margin is the focal determinant's alone (no boundary form).
     `stack_last`: the tangents' layout for many lanes under `vmap` (see `shoot`).
     """
     shot = shoot(
