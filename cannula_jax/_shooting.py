@@ -332,7 +332,7 @@ def shoot(
     are taken along the $n - 1$ [`torque_free_directions`][] only: the margin is the same
     focal determinant, `Shot.jacobian` is [`completed_jacobian`][]'s $\hat J$,
     `Shot.tangents` holds the $n - 1$ tangents, and the boundary form is that of those
-    directions (a negative eigenvalue there is one of the whole form).
+    directions (a negative eigenvalue there gives a negative direction of the whole form).
     """
     loaded = field.loaded
     kinematic_tangents = kinematic_tangents and kinematics
