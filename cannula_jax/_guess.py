@@ -44,7 +44,11 @@ is then moved by a few steps of Newton's method on the shooting problem itself o
 discretisation, two Tsit5 steps per section (`coarse_polish`): without loads one Newton
 step and three chord steps (its Jacobian kept, the backbone integrated without tangents),
 with loads two of each. It is kept only where those steps stayed finite and the last one
-was below 1e-2 relative, else the rigid guess is.
+was below 1e-2 relative, else the rigid guess is. On *strongly coupled* robots (two tubes
+that each bend by more than `STRONG_COUPLING` rad over one section, see
+[`coupling_angle`][]) two coarse steps per section leave the root up to a few 1e-3 from the
+fine one; there a block's polish takes two coarse Newton steps and then one chord step on
+the fine discretisation.
 The coarse root lies within about 1e-4 (paper robot) to 1e-6 (staggered, helical robots)
 of the fine one, so Newton on the fine discretisation then needs one or two steps instead
 of about four, while a coarse chord step over many lanes costs a fraction of a fine Newton
@@ -59,6 +63,7 @@ and its compilation took about 2 s longer.
 """
 
 import dataclasses
+import functools
 import itertools
 
 import jax
@@ -66,6 +71,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._compile import computed_once
+from ._custom_types import Array, Float
 from ._integrator import FixedSteps, integrate
 from ._loads import combined_force
 from ._shooting import base_twist, chord_step, newton_step, smallest_pivot
@@ -522,13 +528,47 @@ def retry_shifts(num_tubes: int, dtype) -> np.ndarray:
 COARSE_STEPS = 2
 COARSE_SCHEDULE = {False: (1, 3), True: (2, 2)}
 #: The largest relative last step of a coarse polish that is kept.
-COARSE_ACCEPT = 1e-2
+COARSE_ACCEPT = 0.1
+
+#: A block of first starts is polished on the fine discretisation too (`coarse_polish`'s
+#: `fine`) where its [`coupling_angle`][] exceeds this, rad. The coarse root's distance from
+#: the fine one grows steeply with it: measured on 600 random actuations of each benchmark
+#: robot (relative, median), 2e-3 on the paper robot (1.57 rad: its three curved tubes
+#: overlap along their whole length), 2e-9 to 3e-7 over the quartiles of the staggered test
+#: robot's (0.11--0.59 rad) and 1e-11 to 2e-8 over the four-tube robot's (0.13--0.49 rad).
+#: Newton on the fine discretisation needs a third step from a start farther than about
+#: 5e-4.
+STRONG_COUPLING = 1.0
+#: The polish of strongly coupled blocks: `(newton, chord)` coarse steps before its fine
+#: chord step, which takes the last Newton step's Jacobian (one at the rigid guess, as in
+#: `COARSE_SCHEDULE`, was too far from the root: 2.33 fine Newton steps per first start
+#: against 2.11 on 2 000 actuations of the paper robot).
+FINE_SCHEDULE = {False: (2, 0), True: (2, 2)}
 
 
-def coarse_polish(field, rotation, secs, x, integrator, active=None):
+def coupling_angle(secs) -> Float[Array, ""]:
+    r"""The largest, over the sections, of the second-largest bending angle of the tubes
+    present, rad: $\max_k \ell_k\,\kappa^{(2)}_k$, with $\ell_k$ the section's length and
+    $\kappa^{(2)}_k$ the second-largest of its tubes' curvature bounds. The tubes' torsion
+    is coupled through products of two curvatures ($w_iu_{iy}$ in `_vector_field`), so this
+    is what the shooting problem's discretisation error grows with (a section with one
+    curved tube bends the backbone without twisting it). 0 for one tube."""
+    if secs.rate.shape[-1] < 2:
+        return jnp.zeros((), secs.rate.dtype)
+    length = jnp.maximum(secs.upper - secs.lower, 0.0)
+    rates = jnp.sort(secs.present * secs.rate, axis=-1)
+    return jnp.max(length * rates[..., -2])
+
+
+def coarse_polish(field, rotation, secs, x, integrator, active=None, fine=None):
     r"""`x` moved by a few Newton and chord steps on a coarse discretisation
     (`COARSE_STEPS` Tsit5 steps per section, `COARSE_SCHEDULE`), or `x` itself where
-    they did not settle.
+    they did not settle. With `fine = substeps` (of `integrator`, the fine discretisation),
+    the coarse steps of `FINE_SCHEDULE` instead and then one chord step on the fine
+    discretisation, kept where it is finite and below `COARSE_ACCEPT` relative: measured on
+    2 000 random actuations of the paper robot, the coarse root lay 2.5e-3 (median) from the
+    fine one and the fine chord step's end 2.7e-5, and Newton then took 2.11 fine steps
+    from the first start instead of 2.90.
 
     The coarse problem's root lies close to the fine one's (measured: within 1e-4
     relative on the paper robot, 1e-6 on the staggered and helical robots of the
@@ -563,9 +603,13 @@ def coarse_polish(field, rotation, secs, x, integrator, active=None):
 
     k = x.shape[0]
     start = (x, jnp.ones((), bool), jnp.full((), jnp.inf, x.dtype), jnp.eye(k, dtype=x.dtype))
-    newton, chords = COARSE_SCHEDULE[field.loaded]
+    newton, chords = (COARSE_SCHEDULE if fine is None else FINE_SCHEDULE)[field.loaded]
     carry = jax.lax.fori_loop(0, newton, body, start)
-    y, ok, last, _ = jax.lax.fori_loop(0, chords, chord, carry)
+    y, ok, last, jac = jax.lax.fori_loop(0, chords, chord, carry)
+    if fine is not None:
+        # The fine chord step is the polish's last: it decides whether the polish is kept.
+        y, finite, delta = chord_step(field, rotation, y, secs, integrator, fine, jac, active)
+        ok, last = ok & finite, relative(y, delta)
     return jnp.where(ok & (last < COARSE_ACCEPT), y, x)
 
 
@@ -577,11 +621,19 @@ def start_table(
     Returns `(table, primary)`: `(count + fallbacks, unknowns)` guesses — the rigid guesses
     at the lumped model's minima (lowest first; `primary` of them are real) and then at the
     fallback shifts of $\\phi^0$ — with zero moment unknowns when loaded; with `polish`,
-    the first of them moved by [`coarse_polish`][].
+    the first of them moved by [`coarse_polish`][] (on the fine discretisation too where the
+    configuration's [`coupling_angle`][] exceeds `STRONG_COUPLING`).
     """
     P, Q = coefficients(field, secs, integrator, substeps, active)
     phi, valid = lumped_minima(field, rotation, P, Q, count)
-    return _table(field, rotation, secs, integrator, active, P, Q, phi, valid, polish)
+    if not polish:
+        return _table(field, rotation, secs, integrator, active, P, Q, phi, valid, False)
+
+    def table(fine):
+        return _table(field, rotation, secs, integrator, active, P, Q, phi, valid, True, fine)
+
+    strong = coupling_angle(secs) > STRONG_COUPLING
+    return jax.lax.cond(strong, lambda: table(substeps), lambda: table(None))
 
 
 def start_tables(
@@ -607,15 +659,24 @@ def start_tables(
     starts = jnp.take_along_axis(grid, pick[..., None], axis=1)
     ends = lumped_newton_compacted(P, Q, phi0, spring, lipschitz, starts, real)
 
-    def finish(e, P, Q, phi0, spring, real, ends):
+    def finish(fine, e, P, Q, phi0, spring, real, ends):
         field, rotation, secs = problem(e)
         phi, valid = lumped_select(P, Q, phi0, spring, real, ends, count)
-        return _table(field, rotation, secs, integrator, active, P, Q, phi, valid, polish)
+        return _table(field, rotation, secs, integrator, active, P, Q, phi, valid, polish, fine)
 
-    return jax.vmap(finish)(configs, P, Q, phi0, spring, real, ends)
+    def tables(fine):
+        return jax.vmap(functools.partial(finish, fine))(configs, P, Q, phi0, spring, real, ends)
+
+    if not polish:
+        return tables(None)
+    # The whole block polishes on the fine discretisation or none of it does: a branch of
+    # the block, since under `vmap` a per-configuration branch would run both sides.
+    coupling = jax.vmap(lambda e: coupling_angle(problem(e)[2]))(configs)
+    strong = jnp.any(coupling > STRONG_COUPLING)
+    return jax.lax.cond(strong, lambda: tables(substeps), lambda: tables(None))
 
 
-def _table(field, rotation, secs, integrator, active, P, Q, phi, valid, polish):
+def _table(field, rotation, secs, integrator, active, P, Q, phi, valid, polish, fine=None):
     phi0 = actuator_angles(field, rotation)
     shifts = jnp.asarray(retry_shifts(field.n, phi0.dtype))
     angles = jnp.concatenate([phi, phi0[None, :] + shifts])
@@ -624,7 +685,8 @@ def _table(field, rotation, secs, integrator, active, P, Q, phi, valid, polish):
         moment = jnp.broadcast_to(base_moment_guess(field), (zetas.shape[0], 2))
         zetas = jnp.concatenate([zetas, moment], axis=1)
     if polish:
-        zetas = zetas.at[0].set(coarse_polish(field, rotation, secs, zetas[0], integrator, active))
+        polished = coarse_polish(field, rotation, secs, zetas[0], integrator, active, fine)
+        zetas = zetas.at[0].set(polished)
     return zetas, jnp.sum(valid)
 
 

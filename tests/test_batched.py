@@ -64,6 +64,55 @@ def test_coarse_polish_moves_the_first_start_next_to_the_root(test_robot, batch)
     assert np.all(near < 1e-2 * far), (near, far)
 
 
+def test_strongly_coupled_blocks_polish_on_the_fine_discretisation(paper_robot, test_robot):
+    # The paper robot's three tubes overlap along their whole curved length (0.1 m at
+    # pi/2 / 0.1 1/m at zero translation), so every section's second-largest bending angle
+    # is pi/2 (closed form): above STRONG_COUPLING. There two coarse steps per section leave
+    # the coarse root about 1e-3 from the fine one, and the polish's fine chord step brings
+    # the first start an order of magnitude or more closer; solve_batch, which takes that
+    # path, still returns solve's equilibria.
+    from cannula_jax._guess import STRONG_COUPLING, coarse_polish, coupling_angle, start_table
+    from cannula_jax._integrator import FixedSteps, static_substeps
+    from cannula_jax._solve import PRIMARY_STARTS, prepare
+
+    rng = np.random.default_rng(12)
+    rotations = rng.uniform(-np.pi, np.pi, (6, 3))
+    translations = np.zeros((6, 3))
+    integrator = FixedSteps()
+    substeps = static_substeps(integrator, paper_robot)
+
+    @jax.jit
+    @jax.vmap
+    def polished(rotation, translation):
+        _, _, rotation, field, secs = prepare(paper_robot, rotation, translation, None)
+        table, _ = start_table(field, rotation, secs, integrator, substeps, PRIMARY_STARTS)
+        coarse = coarse_polish(field, rotation, secs, table[0], integrator)
+        fine = coarse_polish(field, rotation, secs, table[0], integrator, fine=substeps)
+        return coupling_angle(secs), coarse, fine
+
+    angle, coarse, fine = polished(jnp.asarray(rotations), jnp.asarray(translations))
+    np.testing.assert_allclose(angle, np.pi / 2, rtol=1e-12)
+    assert np.pi / 2 > STRONG_COUPLING
+    # The staggered test robot's blocks keep the coarse polish alone.
+    _, _, _, _, secs = prepare(
+        test_robot, jnp.zeros(3), jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION), None
+    )
+    assert float(coupling_angle(secs)) < STRONG_COUPLING
+
+    out = cj.solve_batch(paper_robot, rotations, translations)
+    root = np.asarray(out.base_twist_rate)
+    first = np.asarray(out.start) == 0
+    assert first.sum() >= 4
+    away = lambda x: np.max(np.abs(np.asarray(x) - root) / (1 + np.abs(root)), axis=1)  # noqa: E731
+    assert np.median(away(coarse)[first]) > 1e-4  # the coarse root is a Newton step off
+    assert np.median(away(fine)[first]) < 1e-1 * np.median(away(coarse)[first])
+    for k in range(6):
+        one = cj.solve(paper_robot, jnp.asarray(rotations[k]), jnp.zeros(3), throw=False)
+        assert bool(one.stable) == bool(out.stable[k])
+        assert_close("tip_position", out.tip_position[k], one.tip_position, atol=1e-9)
+        assert_close("base_torque", out.base_torque[k], one.base_torque, atol=1e-9)
+
+
 def test_chord_step_with_the_jacobian_at_its_point_is_the_newton_step(test_robot):
     # The polish's chord steps keep an earlier Jacobian and integrate no tangents; given
     # the Jacobian at their own point they are Newton's step, and repeated they converge
