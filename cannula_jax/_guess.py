@@ -527,8 +527,10 @@ def retry_shifts(num_tubes: int, dtype) -> np.ndarray:
 #: too far from the root's for three chord steps (staggered: 2.81 -> 4.01 fine steps).
 COARSE_STEPS = 2
 COARSE_SCHEDULE = {False: (1, 3), True: (2, 2)}
-#: The largest relative last step of a coarse polish that is kept.
-COARSE_ACCEPT = 0.1
+#: The largest relative last step of a coarse polish that is kept. (0.1 sent one of 6 000
+#: random actuations of the four-tube benchmark robot from its first start's stable root to
+#: a fallback's of higher energy.)
+COARSE_ACCEPT = 1e-2
 
 #: A block of first starts is polished on the fine discretisation too (`coarse_polish`'s
 #: `fine`) where its [`coupling_angle`][] exceeds this, rad. The coarse root's distance from
@@ -544,6 +546,12 @@ STRONG_COUPLING = 1.0
 #: `COARSE_SCHEDULE`, was too far from the root: 2.33 fine Newton steps per first start
 #: against 2.11 on 2 000 actuations of the paper robot).
 FINE_SCHEDULE = {False: (2, 0), True: (2, 2)}
+#: The largest relative fine chord step of such a polish that is kept: where the coarse
+#: Newton steps have not settled, the fine chord step goes on from them. Measured on 2 000
+#: random actuations of the paper robot: 2.11 fine Newton steps per first start, against
+#: 2.29 with `COARSE_ACCEPT`, and on 10 000 (4 000 under the benchmarks' tip force) the same
+#: equilibria as without the fine step, to 1.9e-14 m.
+FINE_ACCEPT = 0.1
 
 
 def coupling_angle(secs) -> Float[Array, ""]:
@@ -565,7 +573,7 @@ def coarse_polish(field, rotation, secs, x, integrator, active=None, fine=None):
     (`COARSE_STEPS` Tsit5 steps per section, `COARSE_SCHEDULE`), or `x` itself where
     they did not settle. With `fine = substeps` (of `integrator`, the fine discretisation),
     the coarse steps of `FINE_SCHEDULE` instead and then one chord step on the fine
-    discretisation, kept where it is finite and below `COARSE_ACCEPT` relative: measured on
+    discretisation, kept where it is finite and below `FINE_ACCEPT` relative: measured on
     2 000 random actuations of the paper robot, the coarse root lay 2.5e-3 (median) from the
     fine one and the fine chord step's end 2.7e-5, and Newton then took 2.11 fine steps
     from the first start instead of 2.90.
@@ -609,7 +617,7 @@ def coarse_polish(field, rotation, secs, x, integrator, active=None, fine=None):
     if fine is not None:
         # The fine chord step is the polish's last: it decides whether the polish is kept.
         y, finite, delta = chord_step(field, rotation, y, secs, integrator, fine, jac, active)
-        ok, last = ok & finite, relative(y, delta)
+        return jnp.where(ok & finite & (relative(y, delta) < FINE_ACCEPT), y, x)
     return jnp.where(ok & (last < COARSE_ACCEPT), y, x)
 
 
