@@ -36,26 +36,35 @@ def test_solve_batch_matches_solve(test_robot, batch):
         assert_close("stability_margin", out.stability_margin[k], one.stability_margin, atol=1e-8)
 
 
-def test_coarse_polish_moves_the_first_start_next_to_the_root(test_robot, batch):
-    # Newton on two Tsit5 steps per section lands within the discretisations' difference of
-    # the fine root (about 1e-6 here), far closer than the rigid guess it starts from.
-    from cannula_jax._guess import coarse_polish, start_table
+def _first_starts(robot, rotations, translations):
+    """Each configuration's first start: the rigid guess, after the coarse polish, after the
+    polish with its fine chord step; and the configuration's coupling angle."""
+    from cannula_jax._guess import coarse_polish, coupling_angle, start_table
     from cannula_jax._integrator import FixedSteps, static_substeps
     from cannula_jax._solve import PRIMARY_STARTS, prepare
 
-    rotations, translations, out = batch
     integrator = FixedSteps()
-    substeps = static_substeps(integrator, test_robot)
+    substeps = static_substeps(integrator, robot)
 
     @jax.jit
     @jax.vmap
     def first_start(rotation, translation):
-        _, _, rotation, field, secs = prepare(test_robot, rotation, translation, None)
+        _, _, rotation, field, secs = prepare(robot, rotation, translation, None)
         table, _ = start_table(field, rotation, secs, integrator, substeps, PRIMARY_STARTS)
-        return table[0], coarse_polish(field, rotation, secs, table[0], integrator)
+        coarse = coarse_polish(field, rotation, secs, table[0], integrator)
+        fine = coarse_polish(field, rotation, secs, table[0], integrator, fine=substeps)
+        return table[0], coarse, fine, coupling_angle(secs)
 
+    starts = first_start(jnp.asarray(rotations), jnp.asarray(translations))
+    return [np.asarray(v) for v in starts]
+
+
+def test_coarse_polish_moves_the_first_start_next_to_the_root(test_robot, batch):
+    # Newton on two Tsit5 steps per section lands within the discretisations' difference of
+    # the fine root (about 1e-6 here), far closer than the rigid guess it starts from.
+    rotations, translations, out = batch
     keep = np.array([k for k in range(8) if k != 5 and int(out.start[k]) == 0])
-    rigid, polished = first_start(jnp.asarray(rotations[keep]), jnp.asarray(translations[keep]))
+    rigid, polished, _, _ = _first_starts(test_robot, rotations[keep], translations[keep])
     root = np.asarray(out.base_twist_rate)[keep]
     far = np.max(np.abs(np.asarray(rigid) - root) / (1 + np.abs(root)), axis=1)
     near = np.max(np.abs(np.asarray(polished) - root) / (1 + np.abs(root)), axis=1)
@@ -71,26 +80,13 @@ def test_strongly_coupled_blocks_polish_on_the_fine_discretisation(paper_robot, 
     # the coarse root about 1e-3 from the fine one, and the polish's fine chord step brings
     # the first start an order of magnitude or more closer; solve_batch, which takes that
     # path, still returns solve's equilibria.
-    from cannula_jax._guess import STRONG_COUPLING, coarse_polish, coupling_angle, start_table
-    from cannula_jax._integrator import FixedSteps, static_substeps
-    from cannula_jax._solve import PRIMARY_STARTS, prepare
+    from cannula_jax._guess import STRONG_COUPLING, coupling_angle
+    from cannula_jax._solve import prepare
 
     rng = np.random.default_rng(12)
     rotations = rng.uniform(-np.pi, np.pi, (6, 3))
     translations = np.zeros((6, 3))
-    integrator = FixedSteps()
-    substeps = static_substeps(integrator, paper_robot)
-
-    @jax.jit
-    @jax.vmap
-    def polished(rotation, translation):
-        _, _, rotation, field, secs = prepare(paper_robot, rotation, translation, None)
-        table, _ = start_table(field, rotation, secs, integrator, substeps, PRIMARY_STARTS)
-        coarse = coarse_polish(field, rotation, secs, table[0], integrator)
-        fine = coarse_polish(field, rotation, secs, table[0], integrator, fine=substeps)
-        return coupling_angle(secs), coarse, fine
-
-    angle, coarse, fine = polished(jnp.asarray(rotations), jnp.asarray(translations))
+    _, coarse, fine, angle = _first_starts(paper_robot, rotations, translations)
     np.testing.assert_allclose(angle, np.pi / 2, rtol=1e-12)
     assert np.pi / 2 > STRONG_COUPLING
     # The staggered test robot's blocks keep the coarse polish alone.
