@@ -544,7 +544,10 @@ STRONG_COUPLING = 1.0
 #: The polish of strongly coupled blocks: `(newton, chord)` coarse steps before its fine
 #: chord step, which takes the last Newton step's Jacobian (one at the rigid guess, as in
 #: `COARSE_SCHEDULE`, was too far from the root: 2.33 fine Newton steps per first start
-#: against 2.11 on 2 000 actuations of the paper robot).
+#: against 2.11 on 2 000 actuations of the paper robot). Under loads, `COARSE_SCHEDULE`'s
+#: steps, then the fine one: the paper robot under the benchmarks' tip force (2 000
+#: actuations, one core) took 3.06 fine Newton steps per configuration instead of 3.88, and
+#: 132.4 instead of 144.3 us per actuation.
 FINE_SCHEDULE = {False: (2, 0), True: (2, 2)}
 #: The largest relative fine chord step of such a polish that is kept: where the coarse
 #: Newton steps have not settled, the fine chord step goes on from them. Measured on 2 000
