@@ -5,6 +5,7 @@ import pathlib
 import warnings
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
@@ -316,3 +317,26 @@ def assert_recovered(cal, truth: dict, sigmas=3.0):
             f"{name}: fitted {cal.values[k]:.6g} +- {cal.standard_errors[k]:.2g}, true "
             f"{value:.6g} ({error:.1f} standard errors)"
         )
+
+
+def first_starts(robot, rotations, translations):
+    """Each configuration's first start: the rigid guess, after the coarse polish, after the
+    polish with its fine chord step; and the configuration's coupling angle."""
+    from cannula_jax._guess import coarse_polish, coupling_angle, start_table
+    from cannula_jax._integrator import FixedSteps, static_substeps
+    from cannula_jax._solve import PRIMARY_STARTS, prepare
+
+    integrator = FixedSteps()
+    substeps = static_substeps(integrator, robot)
+
+    @jax.jit
+    @jax.vmap
+    def first_start(rotation, translation):
+        _, _, rotation, field, secs = prepare(robot, rotation, translation, None)
+        table, _ = start_table(field, rotation, secs, integrator, substeps, PRIMARY_STARTS)
+        coarse = coarse_polish(field, rotation, secs, table[0], integrator)
+        fine = coarse_polish(field, rotation, secs, table[0], integrator, fine=substeps)
+        return table[0], coarse, fine, coupling_angle(secs)
+
+    starts = first_start(jnp.asarray(rotations), jnp.asarray(translations))
+    return [np.asarray(v) for v in starts]

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import assert_close, tube, two_tube_near_threshold
+from helpers import assert_close, first_starts, tube, two_tube_near_threshold
 
 import cannula_jax as cj
 
@@ -36,77 +36,18 @@ def test_solve_batch_matches_solve(test_robot, batch):
         assert_close("stability_margin", out.stability_margin[k], one.stability_margin, atol=1e-8)
 
 
-def _first_starts(robot, rotations, translations):
-    """Each configuration's first start: the rigid guess, after the coarse polish, after the
-    polish with its fine chord step; and the configuration's coupling angle."""
-    from cannula_jax._guess import coarse_polish, coupling_angle, start_table
-    from cannula_jax._integrator import FixedSteps, static_substeps
-    from cannula_jax._solve import PRIMARY_STARTS, prepare
-
-    integrator = FixedSteps()
-    substeps = static_substeps(integrator, robot)
-
-    @jax.jit
-    @jax.vmap
-    def first_start(rotation, translation):
-        _, _, rotation, field, secs = prepare(robot, rotation, translation, None)
-        table, _ = start_table(field, rotation, secs, integrator, substeps, PRIMARY_STARTS)
-        coarse = coarse_polish(field, rotation, secs, table[0], integrator)
-        fine = coarse_polish(field, rotation, secs, table[0], integrator, fine=substeps)
-        return table[0], coarse, fine, coupling_angle(secs)
-
-    starts = first_start(jnp.asarray(rotations), jnp.asarray(translations))
-    return [np.asarray(v) for v in starts]
-
-
 def test_coarse_polish_moves_the_first_start_next_to_the_root(test_robot, batch):
     # Newton on two Tsit5 steps per section lands within the discretisations' difference of
     # the fine root (about 1e-6 here), far closer than the rigid guess it starts from.
     rotations, translations, out = batch
     keep = np.array([k for k in range(8) if k != 5 and int(out.start[k]) == 0])
-    rigid, polished, _, _ = _first_starts(test_robot, rotations[keep], translations[keep])
+    rigid, polished, _, _ = first_starts(test_robot, rotations[keep], translations[keep])
     root = np.asarray(out.base_twist_rate)[keep]
     far = np.max(np.abs(np.asarray(rigid) - root) / (1 + np.abs(root)), axis=1)
     near = np.max(np.abs(np.asarray(polished) - root) / (1 + np.abs(root)), axis=1)
     assert keep.size >= 4
     assert np.all(near < 1e-4), near
     assert np.all(near < 1e-2 * far), (near, far)
-
-
-def test_strongly_coupled_blocks_polish_on_the_fine_discretisation(paper_robot, test_robot):
-    # The paper robot's three tubes overlap along their whole curved length (0.1 m at
-    # pi/2 / 0.1 1/m at zero translation), so every section's second-largest bending angle
-    # is pi/2 (closed form): above STRONG_COUPLING. There two coarse steps per section leave
-    # the coarse root about 1e-3 from the fine one, and the polish's fine chord step brings
-    # the first start an order of magnitude or more closer; solve_batch, which takes that
-    # path, still returns solve's equilibria.
-    from cannula_jax._guess import STRONG_COUPLING, coupling_angle
-    from cannula_jax._solve import prepare
-
-    rng = np.random.default_rng(12)
-    rotations = rng.uniform(-np.pi, np.pi, (6, 3))
-    translations = np.zeros((6, 3))
-    _, coarse, fine, angle = _first_starts(paper_robot, rotations, translations)
-    np.testing.assert_allclose(angle, np.pi / 2, rtol=1e-12)
-    assert np.pi / 2 > STRONG_COUPLING
-    # The staggered test robot's blocks keep the coarse polish alone.
-    _, _, _, _, secs = prepare(
-        test_robot, jnp.zeros(3), jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION), None
-    )
-    assert float(coupling_angle(secs)) < STRONG_COUPLING
-
-    out = cj.solve_batch(paper_robot, rotations, translations)
-    root = np.asarray(out.base_twist_rate)
-    first = np.asarray(out.start) == 0
-    assert first.sum() >= 4
-    away = lambda x: np.max(np.abs(np.asarray(x) - root) / (1 + np.abs(root)), axis=1)  # noqa: E731
-    assert np.median(away(coarse)[first]) > 1e-4  # the coarse root is a Newton step off
-    assert np.median(away(fine)[first]) < 1e-1 * np.median(away(coarse)[first])
-    for k in range(6):
-        one = cj.solve(paper_robot, jnp.asarray(rotations[k]), jnp.zeros(3), throw=False)
-        assert bool(one.stable) == bool(out.stable[k])
-        assert_close("tip_position", out.tip_position[k], one.tip_position, atol=1e-9)
-        assert_close("base_torque", out.base_torque[k], one.base_torque, atol=1e-9)
 
 
 def test_chord_step_with_the_jacobian_at_its_point_is_the_newton_step(test_robot):

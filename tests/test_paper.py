@@ -1,8 +1,8 @@
-"""The figures of Rucker & Webster (2009), Sec. IV."""
+"""The figures of Rucker & Webster (2009), Sec. IV, and what the paper's robot asks of a solver."""
 
 import jax.numpy as jnp
 import numpy as np
-from helpers import assert_close, idealised_robot, tube
+from helpers import assert_close, first_starts, idealised_robot, tube
 
 import cannula_jax as cj
 
@@ -52,3 +52,39 @@ def test_fig5_mirrored_helices_stay_in_the_xz_plane():
     assert np.max(np.abs(np.asarray(sol.position[:, 1]))) < 1e-12
     assert_close("base_torque sum", jnp.sum(sol.base_torque), 0.0, atol=1e-12)
     assert abs(float(sol.base_torque[0])) > 1e-3
+
+
+def test_strongly_coupled_blocks_polish_on_the_fine_discretisation(paper_robot, test_robot):
+    # The paper robot's three tubes overlap along their whole curved length (0.1 m at
+    # pi/2 / 0.1 1/m at zero translation), so every section's second-largest bending angle
+    # is pi/2 (closed form): above STRONG_COUPLING. There two coarse steps per section leave
+    # the coarse root about 1e-3 from the fine one, and the polish's fine chord step brings
+    # the first start an order of magnitude or more closer; solve_batch, which takes that
+    # path, still returns solve's equilibria.
+    from cannula_jax._guess import STRONG_COUPLING, coupling_angle
+    from cannula_jax._solve import prepare
+
+    rng = np.random.default_rng(12)
+    rotations = rng.uniform(-np.pi, np.pi, (6, 3))
+    translations = np.zeros((6, 3))
+    _, coarse, fine, angle = first_starts(paper_robot, rotations, translations)
+    np.testing.assert_allclose(angle, np.pi / 2, rtol=1e-12)
+    assert np.pi / 2 > STRONG_COUPLING
+    # The staggered test robot's blocks keep the coarse polish alone.
+    _, _, _, _, secs = prepare(
+        test_robot, jnp.zeros(3), jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION), None
+    )
+    assert float(coupling_angle(secs)) < STRONG_COUPLING
+
+    out = cj.solve_batch(paper_robot, rotations, translations)
+    root = np.asarray(out.base_twist_rate)
+    first = np.asarray(out.start) == 0
+    assert first.sum() >= 4
+    away = lambda x: np.max(np.abs(np.asarray(x) - root) / (1 + np.abs(root)), axis=1)  # noqa: E731
+    assert np.median(away(coarse)[first]) > 1e-4  # the coarse root is a Newton step off
+    assert np.median(away(fine)[first]) < 1e-1 * np.median(away(coarse)[first])
+    for k in range(6):
+        one = cj.solve(paper_robot, jnp.asarray(rotations[k]), jnp.zeros(3), throw=False)
+        assert bool(one.stable) == bool(out.stable[k])
+        assert_close("tip_position", out.tip_position[k], one.tip_position, atol=1e-9)
+        assert_close("base_torque", out.base_torque[k], one.base_torque, atol=1e-9)
