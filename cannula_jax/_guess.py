@@ -624,34 +624,26 @@ def coarse_polish(field, rotation, secs, x, integrator, active=None, fine=None):
     return jnp.where(ok & (last < COARSE_ACCEPT), y, x)
 
 
-def start_table(
-    field, rotation, secs, integrator, substeps, count: int, active=None, polish: bool = False
-):
+def start_table(field, rotation, secs, integrator, substeps, count: int, active=None):
     """Every start of the branch choice for one configuration.
 
     Returns `(table, primary)`: `(count + fallbacks, unknowns)` guesses — the rigid guesses
     at the lumped model's minima (lowest first; `primary` of them are real) and then at the
-    fallback shifts of $\\phi^0$ — with zero moment unknowns when loaded; with `polish`,
-    the first of them moved by [`coarse_polish`][] (on the fine discretisation too where the
-    configuration's [`coupling_angle`][] exceeds `STRONG_COUPLING`).
+    fallback shifts of $\\phi^0$ — with zero moment unknowns when loaded. (The polished
+    tables of [`solve_batch`][] come from [`start_tables`][].)
     """
     P, Q = coefficients(field, secs, integrator, substeps, active)
     phi, valid = lumped_minima(field, rotation, P, Q, count)
-    if not polish:
-        return _table(field, rotation, secs, integrator, active, P, Q, phi, valid, False)
-
-    def table(fine):
-        return _table(field, rotation, secs, integrator, active, P, Q, phi, valid, True, fine)
-
-    strong = coupling_angle(secs) > STRONG_COUPLING
-    return jax.lax.cond(strong, lambda: table(substeps), lambda: table(None))
+    return _table(field, rotation, secs, integrator, active, P, Q, phi, valid, False)
 
 
 def start_tables(
     problem, configs, integrator, substeps, count: int, active=None, polish: bool = False
 ):
     """[`start_table`][] for a block of configurations at once: `configs` are `(B,)`
-    indices and `problem(e)` gives `(field, rotation, secs)` of one. The same tables, with
+    indices and `problem(e)` gives `(field, rotation, secs)` of one. With `polish`, each first
+    start is moved by [`coarse_polish`][], on the fine discretisation too where any
+    configuration's [`coupling_angle`][] exceeds `STRONG_COUPLING`. The same tables, with
     the lumped search's Newton steps run only from real starts
     ([`lumped_newton_compacted`][]). Measured on 4 096 random actuations in blocks of 128
     (one XLA device), the start table with the coarse polish took 30.3 -> 21.1 us per
