@@ -34,11 +34,11 @@ import numpy as np
 
 from ._compile import jit
 from ._custom_types import Array, ArrayLike, Bool, Float, Int
-from ._guess import start_tables
+from ._guess import STRONG_COUPLING, coupling_bound, start_tables
 from ._integrator import AbstractIntegrator, FixedSteps, static_substeps
 from ._loads import Loads, make_loads
 from ._robot import Robot
-from ._search import lanes as run_lanes
+from ._search import lanes as run_lanes, screen_further_starts
 from ._shooting import MOST_REDUCED_TUBES
 from ._solution import RESULTS
 from ._solve import (
@@ -136,7 +136,7 @@ def _evaluate(field, rotation, x, secs, integrator, substeps, found, ok, rtol, a
 
 
 def _chunk(robot, rotations, translations, loads, guesses, real, integrator, options):
-    rtol, atol, max_steps, lanes, branch, substeps = options
+    rtol, atol, max_steps, lanes, branch, substeps, screen = options
     # Every pass below runs over many lanes at once, where storing the Runge--Kutta stages
     # beats XLA:CPU's recomputing them in each consumer (the same values either way).
     integrator = dataclasses.replace(integrator, stored_stages=True)
@@ -183,6 +183,20 @@ def _chunk(robot, rotations, translations, loads, guesses, real, integrator, opt
         table, primary = jax.lax.map(starts, configs)
         table, primary = table.reshape((-1,) + table.shape[2:])[:N], primary.reshape(-1)[:N]
         slots = PRIMARY_STARTS
+        if screen and loads is None and branch == "stable" and not warm:
+            table, primary = screen_further_starts(
+                problem,
+                table,
+                primary,
+                ok,
+                primary_slots=slots,
+                integrator=integrator,
+                rtol=rtol,
+                atol=atol,
+                max_steps=max_steps,
+                width=lanes,
+                active=active,
+            )
         if warm:
             table = jnp.concatenate([guesses[:, None, :], table], axis=1)
     found = run_lanes(
@@ -414,7 +428,18 @@ def solve_batch(
     if lanes is None:
         lanes = _default_lanes(devices[0].platform, per_device, n, loaded)
     lanes = int(min(per_device, lanes))
-    options = (rtol, atol, int(max_steps), lanes, branch, static_substeps(integrator, robot))
+    # The further starts' coarse screen is compiled only where a configuration may be
+    # strongly coupled (`_guess.coupling_bound`): it lengthens the compile by about a third.
+    screen = coupling_bound(robot) > STRONG_COUPLING
+    options = (
+        rtol,
+        atol,
+        int(max_steps),
+        lanes,
+        branch,
+        static_substeps(integrator, robot),
+        screen,
+    )
     from tqdm.auto import tqdm
 
     def rows(array, index):

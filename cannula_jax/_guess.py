@@ -571,6 +571,39 @@ def coupling_angle(secs) -> Float[Array, ""]:
     return jnp.max(length * rates[..., -2])
 
 
+def coupling_bound(robot) -> float:
+    r"""An upper bound of [`coupling_angle`][] over every actuation of `robot`: the
+    second-largest over the tubes of $\int(|\kappa_i| + |\tau_i|)\,d\sigma$, rad (a
+    section's length times a tube's rate there is at most that tube's share of it). `inf`
+    where it is not known before tracing: a traced robot, or a tube whose precurvature is
+    not piecewise constant."""
+    if robot.num_tubes < 2:
+        return 0.0
+    angles = []
+    for tube in robot.tubes:
+        prec = tube.precurvature
+        leaves = (prec.starts, prec.curvatures, prec.torsions, tube.length)
+        if not prec.is_piecewise_constant or any(isinstance(v, jax.core.Tracer) for v in leaves):
+            return float("inf")
+        starts, length = np.asarray(prec.starts, float), float(tube.length)
+        ends = np.append(starts[1:], length)
+        spans = np.maximum(np.minimum(ends, length) - starts, 0.0)
+        rates = np.abs(np.asarray(prec.curvatures, float)) + np.abs(
+            np.asarray(prec.torsions, float)
+        )
+        angles.append(float(np.sum(rates * spans)))
+    return sorted(angles)[-2]
+
+
+def coarse_integrator(integrator):
+    """The coarse discretisation of the polish and the screen: `COARSE_STEPS` steps per
+    section of `integrator` where it is a [`FixedSteps`][] (its solver and
+    `stored_stages`), Tsit5 otherwise. (Its `substeps` are 1.)"""
+    if isinstance(integrator, FixedSteps):
+        return dataclasses.replace(integrator, steps=COARSE_STEPS)
+    return FixedSteps(steps=COARSE_STEPS)
+
+
 def coarse_polish(field, rotation, secs, x, integrator, active=None, fine=None):
     r"""`x` moved by a few Newton and chord steps on a coarse discretisation
     (`COARSE_STEPS` Tsit5 steps per section, `COARSE_SCHEDULE`), or `x` itself where
@@ -590,10 +623,7 @@ def coarse_polish(field, rotation, secs, x, integrator, active=None, fine=None):
     integrate no tangents. The coarse steps are those of `integrator` where it is a
     [`FixedSteps`][] (its solver and `stored_stages`), with `steps=COARSE_STEPS`; Tsit5
     otherwise."""
-    if isinstance(integrator, FixedSteps):
-        coarse = dataclasses.replace(integrator, steps=COARSE_STEPS)
-    else:
-        coarse = FixedSteps(steps=COARSE_STEPS)
+    coarse = coarse_integrator(integrator)
     tol = jnp.asarray(1e-12, x.dtype)
 
     def relative(new, delta):

@@ -36,6 +36,7 @@ throughput, the same answers to the last bit).
 import jax
 import jax.numpy as jnp
 
+from ._guess import STRONG_COUPLING, coarse_integrator, coupling_angle
 from ._shooting import newton_step
 
 #: A chunk of at least `TAIL_MIN_LANES` lanes finishes its last configurations on a
@@ -75,6 +76,9 @@ SECONDARY_MAX_STEPS = 12
 SECONDARY_PATIENCE = 4
 SECONDARY_ABANDON = 1.0
 
+#: The tolerance of the screen's coarse Newton runs ([`screen_further_starts`][]).
+SCREEN_TOLERANCE = 1e-4
+
 #: The relative step below which an intermediate load step of the continuation hands over
 #: to the next.
 LOAD_STEP_TOLERANCE = 1e-3
@@ -103,6 +107,8 @@ def lanes(
     active=None,
     distinct: float = 1e-6,
     keep_jacobian: bool = False,
+    further: bool = False,
+    energy: bool = True,
 ):
     """Run the branch choice for `N` configurations on `lanes` lanes.
 
@@ -116,6 +122,10 @@ def lanes(
       under large loads). Each load step starts from the secant through the ends of the two
       before it (the second from the end of the first). 0: no such block.
     - `valid`: `(N,)` which configurations to solve at all.
+    - `further`: every start is run as a further primary start (the smaller budget and the
+      abandon rule), as [`screen_further_starts`][] needs.
+    - `energy`: without it, the Newton steps compute no energy (every root compares equal)
+      and their margin is the focal determinant's alone (no boundary form).
 
     Returns per configuration: the unknowns chosen, whether any start converged, whether
     the one chosen is stable, `multistable`, the start index, the Newton steps taken, and
@@ -155,9 +165,21 @@ def lanes(
 
     def step_one(e, x, scale):
         field, rotation, secs = problem(e, scale)
-        return newton_step(
-            field, rotation, x, secs, integrator, substeps, rtol, atol, active, stack_last=lanes > 1
+        out = newton_step(
+            field,
+            rotation,
+            x,
+            secs,
+            integrator,
+            substeps,
+            rtol,
+            atol,
+            active,
+            energy=energy,
+            stack_last=lanes > 1,
         )
+        # Without the energy (the screen's one start per job compares none) it is 0.
+        return out if energy else out[:4] + (jnp.zeros((), x.dtype),) + out[5:]
 
     if lanes == 1:
         # One lane (`solve`): the step traced as it is, not through `vmap`'s batching,
@@ -231,7 +253,7 @@ def lanes(
         next_load = busy & (converged | close & finite) & continued & (t < continuation - 1)
         # A further primary start (not the first, not a continued or fallback one) has a
         # smaller budget: see SECONDARY_MAX_STEPS.
-        secondary = (j > W) & (j < first_continued)
+        secondary = further | (j > W) & (j < first_continued)
         budget = jnp.where(secondary, min(max_steps, SECONDARY_MAX_STEPS), max_steps)
         hopeless = secondary & (it > SECONDARY_PATIENCE) & (relative > SECONDARY_ABANDON)
         job_end = busy & ~next_load & (converged | ~finite | (it >= budget) | hopeless)
@@ -343,3 +365,77 @@ def lanes(
         count=record["count"],
         margin=record["margin"],
     )
+
+
+def screen_further_starts(
+    problem,
+    table,
+    primary,
+    valid,
+    *,
+    primary_slots: int,
+    integrator,
+    rtol,
+    atol,
+    max_steps: int,
+    width: int,
+    active=None,
+):
+    r"""The further primary starts of strongly coupled configurations, screened by Newton
+    on the coarse discretisation ([`solve_batch`][] only): `(table, primary)` again, where
+    each configuration keeps, after its first start, only the further ones whose coarse
+    Newton run (with their budget and abandon rule, on [`lanes`][]) ends on a stable root,
+    moved to that root, in their order.
+
+    On the paper robot a further start that wanders costs the lanes five fine Newton steps
+    or more before it is given up, and one that converges four to seven; a coarse Newton
+    step (`COARSE_STEPS` Tsit5 steps per section against six) costs about a third of a fine
+    one there. Measured on 2 000 random actuations (324 with further starts): every one of
+    the 89 further starts whose fine Newton run ended on another stable root ended on a
+    stable root on the coarse discretisation too; the 227 configurations whose further
+    starts all failed there spent 4.6 fine steps each on them. Where the coarse
+    discretisation is nearly the fine one (weakly coupled robots) screening would cost as
+    much as it saves, so only a chunk with a configuration above `STRONG_COUPLING` is
+    screened (a branch of the whole chunk).
+
+    `table`: `(N, starts, unknowns)`, the primary starts first; `primary`: `(N,)` how many
+    of the `primary_slots` are real; `problem(e, scale)` as for [`lanes`][].
+    """
+    N, K, k = table.shape
+    F = primary_slots - 1
+    if F < 1:
+        return table, primary
+    owner = jnp.repeat(jnp.arange(N), F)
+    rows = table[:, 1 : 1 + F]
+    real = (jnp.arange(1, 1 + F)[None, :] < primary[:, None]) & valid[:, None]
+
+    def screen(table, primary):
+        found = lanes(
+            lambda j, scale: problem(owner[j], scale),
+            rows.reshape(N * F, 1, k),
+            jnp.zeros(N * F, int),
+            real.reshape(-1),
+            warm=True,
+            branch="nearest",
+            primary_slots=0,
+            integrator=coarse_integrator(integrator),
+            substeps=1,
+            rtol=SCREEN_TOLERANCE,
+            atol=SCREEN_TOLERANCE,
+            max_steps=max_steps,
+            lanes=width,
+            active=active,
+            further=True,
+            energy=False,
+        )
+        keep = found["stable"].reshape(N, F) & real
+        moved = jnp.where(keep[..., None], found["x"].reshape(N, F, k), rows)
+        # The kept starts first, in their order; the others after them (not run).
+        order = jnp.argsort(~keep, axis=1, stable=True)
+        moved = jnp.take_along_axis(moved, order[..., None], axis=1)
+        first = jnp.minimum(primary, 1)
+        return table.at[:, 1 : 1 + F].set(moved), first + jnp.sum(keep, axis=1)
+
+    coupling = jax.vmap(lambda e: coupling_angle(problem(e, 1.0)[2]))(jnp.arange(N))
+    strong = jnp.any(valid & (coupling > STRONG_COUPLING))
+    return jax.lax.cond(strong, screen, lambda t, p: (t, p), table, primary)
