@@ -163,6 +163,7 @@ def _chunk(robot, rotations, translations, loads, guesses, real, integrator, opt
 
     N = rotations.shape[0]
     warm = guesses is not None
+    source = None  # the screen's reordering of the primary starts
     if warm and branch == "nearest":
         # Newton from the warm starts only (e.g. every start of a multistart).
         table, primary, slots = guesses[:, None, :], jnp.zeros(N, int), 0
@@ -184,15 +185,13 @@ def _chunk(robot, rotations, translations, loads, guesses, real, integrator, opt
         table, primary = table.reshape((-1,) + table.shape[2:])[:N], primary.reshape(-1)[:N]
         slots = PRIMARY_STARTS
         if screen and loads is None and branch == "stable" and not warm:
-            table, primary = screen_further_starts(
+            table, primary, source = screen_further_starts(
                 problem,
                 table,
                 primary,
                 ok,
                 primary_slots=slots,
                 integrator=integrator,
-                rtol=rtol,
-                atol=atol,
                 max_steps=max_steps,
                 width=lanes,
                 active=active,
@@ -216,6 +215,9 @@ def _chunk(robot, rotations, translations, loads, guesses, real, integrator, opt
         lanes=lanes,
         active=active,
     )
+    if source is not None:
+        # `start` numbers the starts as the table did before the screen moved them.
+        found["start"] = jnp.take_along_axis(source, found["start"][:, None], axis=1)[:, 0]
 
     def evaluate(e, x, found_e):
         field, rotation, sec = problem(e)

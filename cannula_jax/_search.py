@@ -375,14 +375,12 @@ def screen_further_starts(
     *,
     primary_slots: int,
     integrator,
-    rtol,
-    atol,
     max_steps: int,
     width: int,
     active=None,
 ):
     r"""The further primary starts of strongly coupled configurations, screened by Newton
-    on the coarse discretisation ([`solve_batch`][] only): `(table, primary)` again, where
+    on the coarse discretisation ([`solve_batch`][] only): `(table, primary, rows)`, where
     each configuration keeps, after its first start, only the further ones whose coarse
     Newton run (with their budget and abandon rule, on [`lanes`][]) ends on a stable root,
     moved to that root, in their order.
@@ -399,17 +397,20 @@ def screen_further_starts(
     screened (a branch of the whole chunk).
 
     `table`: `(N, starts, unknowns)`, the primary starts first; `primary`: `(N,)` how many
-    of the `primary_slots` are real; `problem(e, scale)` as for [`lanes`][].
+    of the `primary_slots` are real; `problem(e, scale)` as for [`lanes`][]. Also returns
+    `(N, starts)`: the row of the table given that each row of the new one came from (so
+    that a start index reads the same with and without the screen).
     """
     N, K, k = table.shape
     F = primary_slots - 1
+    identity = jnp.broadcast_to(jnp.arange(K), (N, K))
     if F < 1:
-        return table, primary
+        return table, primary, identity
     owner = jnp.repeat(jnp.arange(N), F)
     rows = table[:, 1 : 1 + F]
     real = (jnp.arange(1, 1 + F)[None, :] < primary[:, None]) & valid[:, None]
 
-    def screen(table, primary):
+    def screen(table, primary, index):
         found = lanes(
             lambda j, scale: problem(owner[j], scale),
             rows.reshape(N * F, 1, k),
@@ -434,8 +435,12 @@ def screen_further_starts(
         order = jnp.argsort(~keep, axis=1, stable=True)
         moved = jnp.take_along_axis(moved, order[..., None], axis=1)
         first = jnp.minimum(primary, 1)
-        return table.at[:, 1 : 1 + F].set(moved), first + jnp.sum(keep, axis=1)
+        return (
+            table.at[:, 1 : 1 + F].set(moved),
+            first + jnp.sum(keep, axis=1),
+            index.at[:, 1 : 1 + F].set(1 + order),
+        )
 
     coupling = jax.vmap(lambda e: coupling_angle(problem(e, 1.0)[2]))(jnp.arange(N))
     strong = jnp.any(valid & (coupling > STRONG_COUPLING))
-    return jax.lax.cond(strong, screen, lambda t, p: (t, p), table, primary)
+    return jax.lax.cond(strong, screen, lambda *a: a, table, primary, identity)

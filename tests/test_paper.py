@@ -42,6 +42,41 @@ def test_fig4_twist_starts_at_base_angles_and_relaxes(paper_robot):
     assert spread[-1] < spread[0]
 
 
+def test_further_starts_are_screened_on_the_coarse_discretisation(paper_robot, test_robot):
+    # solve_batch screens the further lumped-model starts of strongly coupled robots by
+    # Newton on the coarse discretisation and runs on the fine one only those that end on a
+    # stable root there. The branch choice must not change: solve runs every further start
+    # on the fine discretisation, and both must keep the same equilibrium and see the same
+    # other stable ones (`multistable`), element for element.
+    from cannula_jax._guess import STRONG_COUPLING, coupling_angle, coupling_bound
+    from cannula_jax._solve import prepare
+
+    # The static bound that decides whether a robot's batches compile the screen: the
+    # second-largest bending angle of its tubes, pi/2 for the paper robot's three
+    # quarter-circle tubes (closed form), and a bound of every section's coupling angle.
+    assert_close("coupling bound", coupling_bound(paper_robot), np.pi / 2, atol=1e-6)
+    assert coupling_bound(test_robot) < STRONG_COUPLING
+    rng = np.random.default_rng(5)
+    for translation in -rng.uniform(0.0, 0.03, (4, 3)):
+        for robot in (paper_robot, test_robot):
+            secs = prepare(robot, jnp.zeros(3), jnp.asarray(translation), None)[-1]
+            assert float(coupling_angle(secs)) <= coupling_bound(robot) + 1e-12
+
+    count = 40
+    rotations = rng.uniform(-np.pi, np.pi, (count, 3))
+    translations = np.zeros((count, 3))
+    out = cj.solve_batch(paper_robot, rotations, translations)
+    multistable = 0
+    for k in range(count):
+        one = cj.solve(paper_robot, jnp.asarray(rotations[k]), jnp.zeros(3), throw=False)
+        assert bool(one.stable) == bool(out.stable[k])
+        assert bool(one.multistable) == bool(out.multistable[k])
+        assert_close("tip_position", out.tip_position[k], one.tip_position, atol=1e-9)
+        multistable += bool(one.multistable)
+    # Some of them have another stable equilibrium, which only a further start finds.
+    assert multistable >= 2
+
+
 def test_fig5_mirrored_helices_stay_in_the_xz_plane():
     # Two helices mirrored about the x-z plane: curvature k, torsion +t and -t, rotations
     # a and pi - a. The mirror symmetry forces a planar shape and opposite torques.
