@@ -67,8 +67,8 @@ class BatchSolution(eqx.Module):
     - `energy`, `work`: `(batch,)`, J. `residual`: `(batch, n)` (`(batch, n + 2)` with
       loads), the tip conditions, 1/m.
     - `converged`, `result`, `num_steps`, `stable`, `stability_margin`, `multistable`: as
-      in [`Solution`][] (`num_steps` counts the Newton steps of every start tried, not
-      the first start's coarse polish).
+      in [`Solution`][] (`num_steps` counts the fine Newton steps of every start tried, not
+      the first start's coarse polish nor the coarse screen of the further starts).
     - `start`: `(batch,)` int, which start of the branch choice gave the equilibrium
       (see `_search`).
 
@@ -329,9 +329,11 @@ def solve_batch(
     r"""Solve many actuations of one robot; the fast path for workspaces and benchmarks.
 
     Gives the equilibria of `jax.vmap(cj.solve)` (same discretisation, tolerances, starts
-    and branch choice), many times faster: each compiled chunk keeps a fixed number of
-    *lanes* busy, each lane running Newton on one configuration, its starts in order, and
-    taking the next configuration when it is done, all in a structure-of-arrays layout.
+    and branch choice; on strongly coupled robots the further starts are screened on a
+    coarse discretisation first, see `_search`), many times faster: each compiled chunk
+    keeps a fixed number of *lanes* busy, each lane running Newton on one configuration,
+    its starts in order, and taking the next configuration when it is done, all in a
+    structure-of-arrays layout.
     See the module docstring and `benchmarks/README.md`.
 
     **Arguments:**

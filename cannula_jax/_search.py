@@ -17,6 +17,14 @@ policy, `branch`:
 - `"nearest"`: Newton from the first start only (the warm start, or the lumped model's
   lowest minimum).
 
+**The screen** ([`solve_batch`][] only, without loads or a warm start). On strongly coupled
+robots the further primary starts are first run by Newton on the coarse discretisation of
+`_guess.coarse_polish` ([`screen_further_starts`][], with the same budget and abandon rule,
+on lanes of their own), and only those that end on a stable root there are run on the fine
+one, from that root. On the paper robot that takes about 0.8 of the 3.2 fine Newton steps
+per configuration out of the lanes and finds the same equilibria and the same `multistable`
+flags (see that function).
+
 **Lanes.** A lane holds one configuration and runs its starts one Newton step per
 iteration; a start ends when its step is small (converged), not finite, or after
 `max_steps` steps, and when the configuration is done its lane takes the next one of the
@@ -385,16 +393,19 @@ def screen_further_starts(
     Newton run (with their budget and abandon rule, on [`lanes`][]) ends on a stable root,
     moved to that root, in their order.
 
-    On the paper robot a further start that wanders costs the lanes five fine Newton steps
-    or more before it is given up, and one that converges four to seven; a coarse Newton
+    On the paper robot a further start that wanders costs the lanes five to twelve fine
+    Newton steps before it is given up, and one that converges up to ten; a coarse Newton
     step (`COARSE_STEPS` Tsit5 steps per section against six) costs about a third of a fine
-    one there. Measured on 2 000 random actuations (324 with further starts): every one of
-    the 89 further starts whose fine Newton run ended on another stable root ended on a
-    stable root on the coarse discretisation too; the 227 configurations whose further
-    starts all failed there spent 4.6 fine steps each on them. Where the coarse
-    discretisation is nearly the fine one (weakly coupled robots) screening would cost as
-    much as it saves, so only a chunk with a configuration above `STRONG_COUPLING` is
-    screened (a branch of the whole chunk).
+    one there. Measured on the second starts of 2 000 random actuations (324 have one): the
+    89 whose fine Newton run ended on another stable root all ended on a stable root on the
+    coarse discretisation too (as did 8 more); the 227 that the screen drops took 6.6 fine
+    steps each. The coarse runs stop at `SCREEN_TOLERANCE`: their root lies about 2e-3 from
+    the fine one anyway (the fine steps after it were the same at 1e-10, 1e-6 and 1e-4), and
+    they compute no energy or boundary form (a start the focal determinant alone calls
+    stable is kept). Where the coarse discretisation is nearly the fine one (weakly coupled
+    robots) the screen would cost about as much as it saves, so only a chunk with a
+    configuration above `STRONG_COUPLING` is screened (a branch of the whole chunk), and
+    `solve_batch` compiles it only for robots whose `_guess.coupling_bound` exceeds that.
 
     `table`: `(N, starts, unknowns)`, the primary starts first; `primary`: `(N,)` how many
     of the `primary_slots` are real; `problem(e, scale)` as for [`lanes`][]. Also returns
