@@ -275,10 +275,15 @@ def _integrator(robot, steps: int):
     a smooth backbone (for the picture and `--backbone`) and a tighter result than the
     library's default; compile time does not depend on the step count.
     """
-    from ._integrator import FixedSteps
+    from ._integrator import FixedSteps, static_substeps
 
     rule = FixedSteps()
-    return FixedSteps(steps=max(rule.points_per_section * int(rule.substeps(robot)), steps))
+    # `static_substeps` evaluates the rule in NumPy: each eager JAX operation would be a
+    # program of its own to trace and fetch from the cache (14 of them, on every call).
+    substeps = static_substeps(rule, robot)
+    if substeps is None:  # not known before tracing (cannot happen for a robot file's tubes)
+        substeps = int(rule.substeps(robot))
+    return FixedSteps(steps=max(rule.points_per_section * substeps, steps))
 
 
 # The fields of a Solution that the CLI reads (record, table, pictures).

@@ -69,14 +69,15 @@ def _accepts(options: dict) -> bool:
     """Whether this jaxlib compiles a program with `options` (known from an earlier probe
     with all of them, or by a probe now)."""
     import jax
-    import jax.numpy as jnp
+    import numpy as np
 
     items = set(options.items())
     if items <= _ACCEPTED:
         return True
     try:
         probe = jax.jit(lambda x: x + 1, compiler_options=options)
-        jax.block_until_ready(probe(jnp.zeros((), jnp.int32)))
+        # A NumPy argument: `jnp.zeros` would be a second program to compile.
+        jax.block_until_ready(probe(np.zeros((), np.int32)))
     except Exception:  # "No such compile option": this jaxlib has no such knob
         return False
     _ACCEPTED.update(items)

@@ -21,6 +21,7 @@ import abc
 from collections.abc import Sequence
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -73,13 +74,32 @@ class AbstractPrecurvature(eqx.Module):
         """Whether `(kappa, tau)` is constant between breakpoints (a static fact)."""
 
 
-def _as_float_array(value, name: str) -> Array:
+def _as_float_array(value, name: str) -> Array | np.ndarray:
+    """`value` as a floating-point array of a strong dtype: NumPy where it is concrete (so
+    that building a robot runs no JAX operation: each eager one is a program of its own to
+    trace and compile or fetch from the cache, about 10 ms each on every command-line
+    call), JAX where it is traced. [`_leaf`][] makes the leaf stored."""
+    if not isinstance(value, jax.core.Tracer):
+        host = np.asarray(value)
+        if np.issubdtype(host.dtype, np.floating):
+            return host
+        return host.astype(jnp.result_type(float))
     array = jnp.asarray(value)
     # A strong dtype: a Python float would give a weakly typed leaf, and robots built from
     # floats and from arrays would then compile separately.
     dtype = array.dtype if jnp.issubdtype(array.dtype, jnp.floating) else jnp.result_type(float)
     array = jnp.asarray(array, dtype=dtype)
     return array
+
+
+def _leaf(value) -> Array:
+    """A module's array leaf from [`_as_float_array`][]'s value: a NumPy array is put on
+    the default device (a transfer, no program compiled), in JAX's dtype for it."""
+    return jax.device_put(value) if isinstance(value, np.ndarray) else value
+
+
+def _zeros_like(value):
+    return np.zeros_like(value) if isinstance(value, np.ndarray) else jnp.zeros_like(value)
 
 
 class _AbstractPiecewiseConstant(AbstractPrecurvature):
@@ -135,7 +155,7 @@ class Straight(_AbstractPiecewiseConstant):
     torsions: Float[Array, " 0"]
 
     def __init__(self):
-        empty = jnp.zeros((0,), dtype=jnp.result_type(float))
+        empty = _leaf(np.zeros((0,), dtype=jnp.result_type(float)))
         self.starts = empty
         self.curvatures = empty
         self.torsions = empty
@@ -159,9 +179,9 @@ class Arc(_AbstractPiecewiseConstant):
         start = _as_float_array(start, "start")
         _check_scalar(curvature, "Arc", "curvature")
         _check_scalar(start, "Arc", "start")
-        self.starts = start[None]
-        self.curvatures = curvature[None]
-        self.torsions = jnp.zeros_like(self.curvatures)
+        self.starts = _leaf(start[None])
+        self.curvatures = _leaf(curvature[None])
+        self.torsions = _leaf(_zeros_like(curvature[None]))
 
     @property
     def curvature(self) -> Scalar:
@@ -196,9 +216,9 @@ class Helix(_AbstractPiecewiseConstant):
         start = _as_float_array(start, "start")
         for value, name in ((curvature, "curvature"), (torsion, "torsion"), (start, "start")):
             _check_scalar(value, "Helix", name)
-        self.starts = start[None]
-        self.curvatures = curvature[None]
-        self.torsions = torsion[None]
+        self.starts = _leaf(start[None])
+        self.curvatures = _leaf(curvature[None])
+        self.torsions = _leaf(torsion[None])
 
     @property
     def curvature(self) -> Scalar:
@@ -241,9 +261,7 @@ class Piecewise(_AbstractPiecewiseConstant):
         starts = _as_float_array(starts, "starts")
         curvatures = _as_float_array(curvatures, "curvatures")
         torsions = (
-            jnp.zeros_like(curvatures)
-            if torsions is None
-            else _as_float_array(torsions, "torsions")
+            _zeros_like(curvatures) if torsions is None else _as_float_array(torsions, "torsions")
         )
         for value, name in ((starts, "starts"), (curvatures, "curvatures"), (torsions, "torsions")):
             if value.ndim != 1:
@@ -262,9 +280,9 @@ class Piecewise(_AbstractPiecewiseConstant):
         concrete = _concrete(starts)
         if concrete is not None and np.any(np.diff(concrete) < 0):
             raise ValueError(f"Piecewise: `starts` must be increasing; got {concrete.tolist()}.")
-        self.starts = starts
-        self.curvatures = curvatures
-        self.torsions = torsions
+        self.starts = _leaf(starts)
+        self.curvatures = _leaf(curvatures)
+        self.torsions = _leaf(torsions)
 
 
 class AbstractSmoothPrecurvature(AbstractPrecurvature):

@@ -11,22 +11,22 @@ $\rho A g$ per metre, $A = \frac{\pi}{4}(D_o^2 - D_i^2)$.
 """
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ._custom_types import Array, ArrayLike, Scalar
-from ._precurvature import AbstractPrecurvature, Straight, _concrete
+from ._precurvature import AbstractPrecurvature, Straight, _as_float_array, _concrete, _leaf
 
 
 def _field(value, name: str) -> Array:
-    array = jnp.asarray(value)
-    # A strong dtype: a Python float would give a weakly typed leaf, and robots built from
-    # floats and from arrays would then compile separately.
-    dtype = array.dtype if jnp.issubdtype(array.dtype, jnp.floating) else jnp.result_type(float)
-    array = jnp.asarray(array, dtype=dtype)
+    # A strong floating dtype (a Python float would give a weakly typed leaf, and robots
+    # built from floats and from arrays would then compile separately), converted in NumPy
+    # where the value is concrete (see `_as_float_array`).
+    array = _as_float_array(value, name)
     if array.ndim != 0:
         raise ValueError(f"Tube: `{name}` must be a scalar; got shape {array.shape}.")
-    return array
+    return _leaf(array)
 
 
 class Tube(eqx.Module):
@@ -94,15 +94,22 @@ class Tube(eqx.Module):
         self.length = _field(length, "length")
         self.precurvature = precurvature
         self.density = None if density is None else _field(density, "density")
-        for ok, message in self.constraints():
+        # Checked in NumPy where every number is concrete (no JAX program per check).
+        leaves = [v for v in jax.tree.leaves(self) if hasattr(v, "shape")]
+        host = not any(isinstance(v, jax.core.Tracer) for v in leaves)
+        for ok, message in self.constraints(np if host else jnp):
             concrete = _concrete(ok)
             if concrete is not None and not bool(concrete):
                 raise ValueError(f"Tube: {message()}")
 
-    def constraints(self) -> list:
+    def constraints(self, xp=jnp) -> list:
         """`(ok, message)` pairs for every constraint on the tube's numbers: `ok` a JAX
-        boolean (concrete or traced), `message()` the text naming the field."""
+        boolean (concrete or traced), `message()` the text naming the field. With
+        `xp=numpy` (concrete numbers only), NumPy booleans."""
         checks = []
+        if xp is np:
+            # The same checks on host copies of the numbers.
+            self = jax.tree.map(np.asarray, self)
 
         def value(x):
             v = _concrete(x)
@@ -120,7 +127,7 @@ class Tube(eqx.Module):
         for name, x in fields:
             if x is not None:
                 checks.append(
-                    (jnp.isfinite(x), lambda n=name, x=x: f"`{n}` must be finite; got {value(x)}.")
+                    (xp.isfinite(x), lambda n=name, x=x: f"`{n}` must be finite; got {value(x)}.")
                 )
         for name, x in fields:
             if name in ("outer_diameter", "youngs_modulus", "length", "shear_modulus", "density"):
@@ -161,13 +168,13 @@ class Tube(eqx.Module):
         if breakpoints.shape[0]:
             checks.append(
                 (
-                    jnp.all(jnp.isfinite(breakpoints)),
+                    xp.all(xp.isfinite(breakpoints)),
                     lambda: "the precurvature's section starts must be finite.",
                 )
             )
             checks.append(
                 (
-                    jnp.all(breakpoints >= 0),
+                    xp.all(breakpoints >= 0),
                     lambda: (
                         "the precurvature's `start` must be >= 0 (arc length from the tube's "
                         f"base); got {value(breakpoints)}."
@@ -176,7 +183,7 @@ class Tube(eqx.Module):
             )
             checks.append(
                 (
-                    jnp.all(breakpoints <= self.length),
+                    xp.all(breakpoints <= self.length),
                     lambda: (
                         "the precurvature's curved part starts beyond the tube's end: start "
                         f"{value(breakpoints)} m > length {value(self.length)} m."
@@ -188,7 +195,7 @@ class Tube(eqx.Module):
             if leaf is not None and leaf.shape[0]:
                 checks.append(
                     (
-                        jnp.all(jnp.isfinite(leaf)),
+                        xp.all(xp.isfinite(leaf)),
                         lambda n=leaf_name: f"the precurvature's `{n}` must be finite.",
                     )
                 )
