@@ -70,6 +70,41 @@ def test_paper_robot_file_is_the_papers_robot():
     assert_close("translation", f.translation, np.zeros(3), atol=0)
 
 
+def test_robot_files_are_built_without_jax_programs():
+    # Every eager JAX operation is a program of its own to trace and compile (or fetch from
+    # the cache): about 10 ms each on every command-line call. A robot file's tubes are
+    # built and checked in NumPy, and their leaves are still strongly typed JAX arrays;
+    # tubes built from traced numbers keep the JAX path.
+    import logging
+
+    messages = []
+
+    class Record(logging.Handler):
+        def emit(self, record):
+            messages.append(record.getMessage())
+
+    handler = Record()
+    logging.getLogger("jax").addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            f = cj.load_robot(EXAMPLES / "four_tube_helix.toml")
+    finally:
+        logging.getLogger("jax").removeHandler(handler)
+    assert not [m for m in messages if m.startswith("Compiling")]
+    for leaf in jax.tree.leaves(f.robot):
+        assert isinstance(leaf, jax.Array) and leaf.dtype == jnp.float64 and not leaf.weak_type
+
+    @jax.jit
+    def stiffness(od):
+        return cj.Tube(od, 0.5e-3, 60e9, 0.1, cj.Arc(10.0), poisson_ratio=0.3).bending_stiffness
+
+    assert_close(
+        "EI", stiffness(1e-3), 60e9 * np.pi / 64 * (1e-3**4 - 0.5e-3**4), atol=0, rtol=1e-12
+    )
+    with pytest.raises(ValueError, match="inner_diameter"):
+        cj.Tube(1e-3, 2e-3, 60e9, 0.1, poisson_ratio=0.3)
+
+
 def test_test_robot_file_is_the_published_test_robot():
     # OD/ID 0.92/0.80, 1.10/0.97, 1.40/1.20 mm; straight/curved 190/60, 120/80, 90/40 mm;
     # curvatures 25, 10 and 1/0.14 1/m (given as a 140 mm radius); E 65 GPa, nu 0.32.
