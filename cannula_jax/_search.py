@@ -173,19 +173,8 @@ def lanes(
 
     def step_one(e, x, scale):
         field, rotation, secs = problem(e, scale)
-        out = newton_step(
-            field,
-            rotation,
-            x,
-            secs,
-            integrator,
-            substeps,
-            rtol,
-            atol,
-            active,
-            energy=energy,
-            stack_last=lanes > 1,
-        )
+        problem_at_x = (field, rotation, x, secs, integrator, substeps, rtol, atol, active)
+        out = newton_step(*problem_at_x, energy=energy, stack_last=lanes > 1)
         # Without the energy (the screen's one start per job compares none) it is 0.
         return out if energy else out[:4] + (jnp.zeros((), x.dtype),) + out[5:]
 

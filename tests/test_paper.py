@@ -65,7 +65,9 @@ def test_further_starts_are_screened_on_the_coarse_discretisation(paper_robot, t
     count = 40
     rotations = rng.uniform(-np.pi, np.pi, (count, 3))
     translations = np.zeros((count, 3))
-    out = cj.solve_batch(paper_robot, rotations, translations)
+    # In chunks of 6: the program that the test above compiled (the suite's time is mostly
+    # compiles).
+    out = cj.solve_batch(paper_robot, rotations, translations, chunk_size=6)
     multistable = 0
     for k in range(count):
         one = cj.solve(paper_robot, jnp.asarray(rotations[k]), jnp.zeros(3), throw=False)
