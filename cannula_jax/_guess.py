@@ -72,7 +72,7 @@ import numpy as np
 
 from ._compile import computed_once
 from ._custom_types import Array, Float
-from ._integrator import FixedSteps, integrate
+from ._integrator import FixedSteps, integrate, piecewise_angle
 from ._loads import combined_force
 from ._shooting import base_twist, chord_step, newton_step, smallest_pivot
 from ._vector_field import State
@@ -585,13 +585,7 @@ def coupling_bound(robot) -> float:
         leaves = (prec.starts, prec.curvatures, prec.torsions, tube.length)
         if not prec.is_piecewise_constant or any(isinstance(v, jax.core.Tracer) for v in leaves):
             return float("inf")
-        starts, length = np.asarray(prec.starts, float), float(tube.length)
-        ends = np.append(starts[1:], length)
-        spans = np.maximum(np.minimum(ends, length) - starts, 0.0)
-        rates = np.abs(np.asarray(prec.curvatures, float)) + np.abs(
-            np.asarray(prec.torsions, float)
-        )
-        angles.append(float(np.sum(rates * spans)))
+        angles.append(float(piecewise_angle(prec, np.asarray(tube.length), np, torsion=True)))
     return sorted(angles)[-2]
 
 

@@ -129,6 +129,21 @@ def _loop(first, last, most: int, body: Callable, carry, masked: bool):
     return jax.lax.scan(trip, carry, jnp.arange(most, dtype=jnp.int32))[0]
 
 
+def piecewise_angle(prec, length, xp=jnp, torsion: bool = False):
+    r"""$\int_0^{L} |\kappa(\sigma)|\,d\sigma$ of a piecewise-constant precurvature on a
+    tube of length `length` (with `torsion`, of $|\kappa| + |\tau|$), rad; `xp` as in
+    [`total_bending_angle`][]."""
+    starts, length = xp.asarray(prec.starts), xp.asarray(length)
+    if starts.shape[0] == 0:
+        return 0.0 * length
+    ends = xp.concatenate([starts[1:], length[None]])
+    spans = xp.maximum(ends - starts, 0.0)
+    rate = xp.abs(xp.asarray(prec.curvatures))
+    if torsion:
+        rate = rate + xp.abs(xp.asarray(prec.torsions))
+    return xp.sum(rate * spans)
+
+
 def total_bending_angle(robot, xp=jnp):
     r"""$\Theta = \max_i \int_0^{L_i} |\kappa_i(\sigma)|\,d\sigma$, rad (traced or not).
 
@@ -139,13 +154,7 @@ def total_bending_angle(robot, xp=jnp):
     for tube in robot.tubes:
         prec = tube.precurvature
         if prec.is_piecewise_constant:
-            starts, length = xp.asarray(prec.starts), xp.asarray(tube.length)
-            if starts.shape[0] == 0:
-                angles.append(0.0 * length)
-                continue
-            ends = xp.concatenate([starts[1:], length[None]])
-            spans = xp.maximum(ends - starts, 0.0)
-            angles.append(xp.sum(xp.abs(xp.asarray(prec.curvatures)) * spans))
+            angles.append(piecewise_angle(prec, tube.length, xp))
         else:
             sigma = jnp.linspace(0.0, 1.0, 65) * tube.length
             kappa = jnp.abs(jax.vmap(lambda x: prec(x)[0])(sigma))

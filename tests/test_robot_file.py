@@ -84,6 +84,8 @@ def test_robot_files_are_built_without_jax_programs():
             messages.append(record.getMessage())
 
     handler = Record()
+    # Programs compiled earlier in the process would not be logged again.
+    jax.clear_caches()
     logging.getLogger("jax").addHandler(handler)
     try:
         with jax.log_compiles(True):
