@@ -9,13 +9,20 @@ off):
   equinox/diffrax program, which is most of what is left of a second `cannula solve`.
 - `exported/`: whole programs traced and lowered once with `jax.export` and serialised
   (`call_exported`, used by the `cannula` command). A second process deserialises the
-  StableHLO instead of tracing, and the XLA cache then supplies the compiled executable.
+  StableHLO instead of tracing.
   A program's file name is a hash of everything it was traced from: the name the caller
   gives it, what it closes over, the structure, shapes and dtypes of its arguments, the
   JAX configuration that shapes tracing, the versions of the JAX stack, and the contents
   of every source file of this package, so an edited or upgraded package never runs a
   stale program. Any failure (no `flatbuffers` to serialise with, an unreadable file, a
   program that cannot be exported) falls back to the ordinary path without a word.
+- `compiled/`: the executable each exported program compiled to
+  (`jax.experimental.serialize_executable`), named by the program's hash and
+  [`machine_key`][] (the backend, XLA's flags, the host CPU). A second process loads and
+  runs it: it neither lowers the exported program again nor looks it up in `jax/`, which
+  took 0.3 s of a 2.8 s second `cannula solve` (measured in turn against the code
+  before; the load itself, about 0.8 s on the paper robot, is XLA's parsing of the
+  program). An unreadable or unloadable executable is compiled again from `exported/`.
 
 Both caches are trusted code, as JAX's documentation warns for its own: do not point them
 at a folder that others can write to.
@@ -118,9 +125,17 @@ def _versions() -> list:
     out = []
     for name in _STACK:
         module = sys.modules.get(name)
-        if module is None and name == "jaxlib":
-            import jaxlib as module
-        out.append((name, getattr(module, "__version__", None)))
+        if module is not None and hasattr(module, "__version__"):
+            out.append((name, module.__version__))
+            continue
+        # Not imported (diffrax and optimistix are imported only where a program is
+        # traced): the installed version, without importing it.
+        version = None
+        with contextlib.suppress(Exception):
+            import importlib.metadata
+
+            version = importlib.metadata.version(name)
+        out.append((name, version))
     return out
 
 
@@ -173,9 +188,9 @@ def call_exported(fn, args, *, name: str, static, root):
       the key, so it must show every value (equinox Modules and plain data do).
     - `root`: the cache folder (what [`enable_compilation_cache`][] returned); None: off.
 
-    **Returns:** `fn(*args)` as computed by the stored program (exported and stored
-    first if there was none), or None if the cache is off or anything failed; the caller
-    then computes `fn(*args)` the ordinary way.
+    **Returns:** `fn(*args)` as computed by the stored executable of the stored program
+    (each exported or compiled and stored first if there was none), or None if the cache
+    is off or anything failed; the caller then computes `fn(*args)` the ordinary way.
     """
     if root is None or cache_disabled() or importlib.util.find_spec("flatbuffers") is None:
         return None  # (jax.export serialises with flatbuffers)
@@ -183,6 +198,13 @@ def call_exported(fn, args, *, name: str, static, root):
         import jax
 
         key = program_key(name, static, args)
+        compiled_path = pathlib.Path(root) / "compiled" / f"{name}-{key}-{machine_key()}.xla"
+        compiled = _load_compiled(compiled_path)
+        if compiled is not None:
+            try:
+                return compiled(*args)
+            except Exception:
+                compiled_path.unlink(missing_ok=True)  # it loads but does not run: replace it
         path = pathlib.Path(root) / "exported" / f"{name}-{key}.jaxexport"
         exported = None
         if path.exists():
@@ -196,6 +218,83 @@ def call_exported(fn, args, *, name: str, static, root):
                 _write_atomically(path, bytes(exported.serialize()))
         from ._compile import compiler_options
 
-        return jax.jit(exported.call, compiler_options=compiler_options())(*args)
+        program = jax.jit(exported.call, compiler_options=compiler_options()).lower(*args)
+        # Compiled afresh, not fetched from JAX's cache: an executable that JAX's cache
+        # loaded serialises without its kernels (jax 0.10.2: "Function ... not found" when
+        # the stored one runs).
+        with _without_jax_cache():
+            compiled = program.compile()
+        with contextlib.suppress(Exception):  # (not every executable can be serialised)
+            _store_compiled(compiled_path, compiled)
+        return compiled(*args)
     except Exception:
+        return None
+
+
+@contextlib.contextmanager
+def _without_jax_cache():
+    """JAX's persistent cache turned off (and back on) around what it wraps."""
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache
+
+    directory = jax.config.jax_compilation_cache_dir
+    if directory is None:
+        yield
+        return
+    jax.config.update("jax_compilation_cache_dir", None)
+    compilation_cache.reset_cache()  # (JAX decides once whether it uses its cache)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_compilation_cache_dir", directory)
+        compilation_cache.reset_cache()
+
+
+def machine_key() -> str:
+    """What a compiled executable depends on beyond its program: the backend and its
+    version, the devices, XLA's flags (`XLA_FLAGS`, e.g. [`enable_loop_kernels`][]) and
+    the host CPU's model and instruction set (XLA:CPU compiles for the host it runs on)."""
+    import platform
+
+    import jax
+
+    cpu = platform.processor()
+    with contextlib.suppress(OSError):
+        with open("/proc/cpuinfo") as info:
+            cpu = "".join(line for line in info if line.startswith(("model name", "flags")))[:4096]
+    devices = jax.devices()
+    parts = [
+        jax.default_backend(),
+        devices[0].client.platform_version,
+        [d.device_kind for d in devices],
+        os.environ.get("XLA_FLAGS", ""),
+        cpu,
+    ]
+    return hashlib.sha256(repr(parts).encode()).hexdigest()[:16]
+
+
+def _store_compiled(path: pathlib.Path, compiled) -> None:
+    import pickle
+
+    from jax.experimental import serialize_executable
+
+    _write_atomically(path, pickle.dumps(serialize_executable.serialize(compiled)))
+
+
+def _load_compiled(path: pathlib.Path):
+    """The executable stored at `path`, or None (none stored, or unreadable: then removed)."""
+    if not path.exists():
+        return None
+    try:
+        import pickle
+
+        import jax
+        from jax.experimental import serialize_executable
+
+        # On the default device, as `jax.jit` compiled it (not on every local device).
+        return serialize_executable.deserialize_and_load(
+            *pickle.loads(path.read_bytes()), execution_devices=jax.devices()[:1]
+        )
+    except Exception:
+        path.unlink(missing_ok=True)
         return None

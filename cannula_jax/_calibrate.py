@@ -56,7 +56,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
 from ._compile import jit
 from ._custom_types import Array, ArrayLike, Float
@@ -318,6 +317,8 @@ def _fit(problem: _Problem, warm, solver, max_iterations, verbose):
     """Levenberg--Marquardt in `x` (z = origin + step x, from x = 0), each evaluation
     warm-started from the equilibria of the last accepted iterate. One `lax.while_loop`
     over optimistix's own steps."""
+    import optimistix as optx  # (not with the package: see `_integrator._diffrax`)
+
     fn = _least_squares_function
     x0 = jnp.zeros_like(problem.origin)
     best0 = jnp.asarray(jnp.inf, x0.dtype)
@@ -1022,6 +1023,8 @@ def calibrate(
     )
     options, z0, dtype = setup.options, setup.z0, jnp.result_type(float)
     initial_predicted, _, _, _ = _observe(problem, z0, held)
+    import optimistix as optx  # (not with the package: see `_integrator._diffrax`)
+
     solver = optx.LevenbergMarquardt(rtol=float(tolerance), atol=float(tolerance))
     # Scale the solver's variables so that every column of the Jacobian at the start has
     # the same norm: optimistix damps with lambda I, so this makes the damping act like

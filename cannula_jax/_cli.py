@@ -10,8 +10,9 @@ User errors end with a message and a non-zero exit status, never a traceback:
   fit did not converge (`calibrate`).
 
 It turns on the compilation cache (`cannula_jax._cache`: JAX's persistent cache, and the
-`solve` program exported once per robot structure), so a second call skips tracing and
-compiling; `--no-cache` or `CANNULA_JAX_CACHE=0` turns it off.
+`solve` program exported and compiled once per robot structure and machine), so a second
+call loads an executable instead of tracing and compiling; `--no-cache` or
+`CANNULA_JAX_CACHE=0` turns it off.
 """
 
 import contextlib
@@ -332,10 +333,10 @@ def _cli_solve(robot, rotation, translation, integrator, cache, loads=None):
     the CLI.
 
     With the cache on (`cache` is its folder), through a program that `jax.export` traced
-    once for this robot structure and these options and stored there: a second process
-    deserialises it instead of tracing `solve` (and the XLA cache supplies the compiled
-    executable). The program returns the fields the CLI reads (`_SOLVE_FIELDS`, where the
-    Solution has them). If anything about it fails, the ordinary solve runs.
+    once for this robot structure and these options and stored there with its compiled
+    executable: a second process loads the executable instead of tracing `solve`. The
+    program returns the fields the CLI reads (`_SOLVE_FIELDS`, where the Solution has
+    them). If anything about it fails, the ordinary solve runs.
     """
     from ._solve import solve
 

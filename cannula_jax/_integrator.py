@@ -23,8 +23,8 @@ each section then takes only the steps its own bending angle needs, at most thos
 
 import abc
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -33,6 +33,20 @@ import numpy as np
 
 from ._compile import computed_once
 from ._custom_types import PyTree
+
+if TYPE_CHECKING:
+    import diffrax
+
+
+def _diffrax():
+    """diffrax, imported where it is first needed (tracing an integration, or checking a
+    solver given), not with the package: the `cannula` command's second call never
+    traces, and importing diffrax (with optimistix and lineax) costs it about half a
+    second."""
+    import diffrax
+
+    return diffrax
+
 
 #: Saved points per section of the default rule, and its largest step count per section.
 _POINTS = 6
@@ -168,7 +182,9 @@ class FixedSteps(AbstractIntegrator):
     **Arguments:**
 
     - `solver`: any explicit diffrax Runge--Kutta solver (`diffrax.AbstractERK`); only its
-      Butcher tableau is used. Default `diffrax.Tsit5()` (order 5).
+      Butcher tableau is used. Default `None`: Tsit5's (order 5). (None rather than
+      `diffrax.Tsit5()`, so that building the default integrator does not import diffrax:
+      about a sixth of a second `cannula solve` that finds its program compiled.)
     - `steps`: steps per section (static), or `None` (default) for the rule: 6 saved points
       per section with $m = \lceil \max(6, \lceil 2.5\,\Theta\rceil) / 6\rceil$ steps
       between consecutive ones ($6m \le 66$ steps per section), $\Theta$ the largest total
@@ -202,14 +218,14 @@ class FixedSteps(AbstractIntegrator):
       than the recomputation (default False).
     """
 
-    solver: diffrax.AbstractERK = diffrax.Tsit5()
+    solver: "diffrax.AbstractERK | None" = None
     steps: int | None = eqx.field(static=True, default=None)
     stored_stages: bool = eqx.field(static=True, default=False)
     per_section: bool = eqx.field(static=True, default=True)
     refine: int = eqx.field(static=True, default=1)
 
     def __check_init__(self):
-        if not isinstance(self.solver, diffrax.AbstractERK):
+        if self.solver is not None and not isinstance(self.solver, _diffrax().AbstractERK):
             raise ValueError(
                 "FixedSteps: `solver` must be an explicit diffrax Runge-Kutta solver such as "
                 f"diffrax.Tsit5(); got {type(self.solver).__name__}."
@@ -260,7 +276,7 @@ class FixedSteps(AbstractIntegrator):
         saved=None,
         steps=None,
     ):
-        tableau = self.solver.tableau
+        tableau = (_diffrax().Tsit5 if self.solver is None else self.solver).tableau
         c = np.concatenate([[0.0], np.asarray(tableau.c)])
         b = np.asarray(tableau.b_sol)
         a_lower = [np.asarray(a) for a in tableau.a_lower]
@@ -381,23 +397,24 @@ class Adaptive(AbstractIntegrator):
 
     **Arguments:**
 
-    - `solver`: a diffrax solver (default `diffrax.Dopri8()`).
+    - `solver`: a diffrax solver (default `None`: `diffrax.Dopri8()`).
     - `rtol`, `atol`: tolerances of the PID controller (on the section mapped to
       $[0, 1]$).
     - `max_steps`: step budget per section.
     - `points`: saved points per section in a solution.
 
-    Forward-mode autodiff (used by Newton's method) goes through; reverse mode needs
+    Forward-mode autodiff (used by Newton's method) goes through (`adjoint`, default
+    `None`: `diffrax.ForwardMode()`); reverse mode needs
     `adjoint=diffrax.DirectAdjoint()` and is slow. Prefer [`FixedSteps`][] except for
     reference solutions.
     """
 
-    solver: diffrax.AbstractSolver = diffrax.Dopri8()
+    solver: "diffrax.AbstractSolver | None" = None
     rtol: float = 1e-12
     atol: float = 1e-12
     max_steps: int = eqx.field(static=True, default=4096)
     points: int = eqx.field(static=True, default=8)
-    adjoint: diffrax.AbstractAdjoint = diffrax.ForwardMode()
+    adjoint: "diffrax.AbstractAdjoint | None" = None
 
     @property
     def points_per_section(self) -> int:
@@ -418,6 +435,7 @@ class Adaptive(AbstractIntegrator):
         steps=None,
     ):
         del substeps, differentiable, steps
+        diffrax = _diffrax()
         f = _scaled(field, lower, upper)
         dtype = jnp.result_type(lower)
         at_points = save or observe is not None
@@ -427,7 +445,7 @@ class Adaptive(AbstractIntegrator):
         )
         solution = diffrax.diffeqsolve(
             diffrax.ODETerm(lambda t, y, args: f(t, y)),
-            self.solver,
+            diffrax.Dopri8() if self.solver is None else self.solver,
             t0=jnp.zeros((), dtype),
             t1=jnp.ones((), dtype),
             dt0=jnp.asarray(0.05, dtype),
@@ -435,7 +453,7 @@ class Adaptive(AbstractIntegrator):
             saveat=saveat,
             stepsize_controller=diffrax.PIDController(rtol=self.rtol, atol=self.atol),
             max_steps=self.max_steps,
-            adjoint=self.adjoint,
+            adjoint=diffrax.ForwardMode() if self.adjoint is None else self.adjoint,
             throw=False,
         )
         ys = solution.ys

@@ -1,13 +1,19 @@
 """What a solve returns, and how it reports failure."""
 
 import equinox as eqx
-import optimistix as optx
 
 from ._custom_types import Array, Bool, BoolScalar, Float, IntScalar, Scalar, TubeVector
 
 
-class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
-    """Result codes of [`solve`][]: optimistix's, plus the ones that are ours."""
+class RESULTS(eqx.Enumeration):
+    """Result codes of [`solve`][] (an `equinox.Enumeration`, as optimistix's are; its own,
+    so that importing the package does not import optimistix)."""
+
+    successful = ""
+    nonlinear_max_steps_reached = (
+        "Newton's method reached `max_steps` from every start without converging. Try a "
+        "larger `max_steps` or an `initial_guess` (the solution at a nearby actuation)."
+    )
 
     invalid_actuation = (
         "The actuation breaks a constraint: translations must satisfy "

@@ -7,7 +7,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
 from ._compile import jit
 from ._custom_types import ArrayLike, IntScalar
@@ -161,6 +160,9 @@ def _solve_core(
     """The solve, and the index of the start whose equilibrium was returned (0: the
     warm start, or the lumped model's lowest minimum; see `_search`)."""
     dtype = jnp.result_type(float)
+    # Imported here, not with the package (see `_integrator._diffrax`).
+    import optimistix as optx
+
     options = _Options(integrator, rtol, atol, max_steps, branch, guess is not None, substeps)
     # The branch is chosen by a search that is not differentiated (a while loop cannot be
     # reverse-differentiated, and its iterates are no business of the derivatives); the

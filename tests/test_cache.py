@@ -1,4 +1,5 @@
-"""The compilation cache: where `enable_compilation_cache` puts it, and the exported programs.
+"""The compilation cache: where `enable_compilation_cache` puts it, the exported programs and
+their stored executables.
 
 The CLI's use of it (a second `cannula solve` gives the same JSON) is in `test_cli.py`.
 """
@@ -83,20 +84,26 @@ def test_enable_compilation_cache_follows_the_environment(tmp_path):
     assert any(name.endswith("-cache") for name in out["files"]), out["files"]
 
 
-def _programs(root: pathlib.Path) -> list:
-    return sorted((root / "exported").glob("*.jaxexport"))
+def _programs(root: pathlib.Path, layer: str = "exported") -> list:
+    return sorted((root / layer).glob("*.jaxexport" if layer == "exported" else "*.xla"))
 
 
 def test_exported_program_is_stored_reused_and_replaced_when_unreadable(tmp_path, monkeypatch):
     pytest.importorskip("flatbuffers")  # jax.export serialises with it
-    exports = []
+    exports, compiles = [], []
     export = jax.export.export
+    store = _cache._store_compiled
 
     def counting_export(*args, **kwargs):
         exports.append(1)  # (in one process JAX's own caches would hide a second trace)
         return export(*args, **kwargs)
 
+    def counting_store(*args):
+        compiles.append(1)  # an executable compiled (or fetched from JAX's cache) anew
+        return store(*args)
+
     monkeypatch.setattr(jax.export, "export", counting_export)
+    monkeypatch.setattr(_cache, "_store_compiled", counting_store)
 
     def fn(x, yz):
         return {"sum": x + yz[0] * yz[1], "more": (x * yz[1], jnp.sin(x))}
@@ -111,24 +118,56 @@ def test_exported_program_is_stored_reused_and_replaced_when_unreadable(tmp_path
         return out
 
     assert call() is not None
-    assert len(exports) == 1 and len(_programs(tmp_path)) == 1
+    assert (len(exports), len(compiles)) == (1, 1)
+    assert len(_programs(tmp_path)) == 1 and len(_programs(tmp_path, "compiled")) == 1
     assert call() is not None
-    assert len(exports) == 1, "the stored program should have been used, not a new export"
-    # An unreadable file is replaced, silently, by a fresh export.
+    # The stored executable ran: no new export, nothing compiled again.
+    assert (len(exports), len(compiles)) == (1, 1)
+    # An unreadable executable is replaced, silently, from the stored program (no export).
+    (executable,) = _programs(tmp_path, "compiled")
+    executable.write_bytes(b"not an executable")
+    assert call() is not None
+    assert (len(exports), len(compiles)) == (1, 2)
+    assert executable.read_bytes() != b"not an executable"
+    # Without it, an unreadable program is replaced by a fresh export.
+    executable.unlink()
     (program,) = _programs(tmp_path)
     program.write_bytes(b"not a program")
     assert call() is not None
-    assert len(exports) == 2
+    assert (len(exports), len(compiles)) == (2, 3)
     jax.export.deserialize(bytearray(program.read_bytes()))
     # What the function closes over, and the package's source, are part of the key.
     call(static="v2")
     monkeypatch.setattr(_cache, "_SOURCE_HASH", "edited")
     call()
     assert len(exports) == 4 and len(_programs(tmp_path)) == 3
+    assert len(_programs(tmp_path, "compiled")) == 3
+    # So are the machine and XLA's flags (an executable is compiled for its host).
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") + " ")
+    call()
+    assert (len(exports), len(_programs(tmp_path, "compiled"))) == (4, 4)
     # Turned off: the caller computes the ordinary way.
     assert call(root=None) is None
     monkeypatch.setenv("CANNULA_JAX_CACHE", "0")
     assert call() is None and len(exports) == 4
+
+
+IMPORT_SCRIPT = r"""
+import sys
+import cannula_jax, cannula_jax._cli
+print(sorted(m for m in ("diffrax", "optimistix", "lineax") if m in sys.modules))
+cannula_jax.FixedSteps(), cannula_jax.Adaptive()
+print(sorted(m for m in ("diffrax", "optimistix", "lineax") if m in sys.modules))
+"""
+
+
+def test_importing_the_package_leaves_diffrax_and_optimistix_for_later():
+    # The command's second call runs a stored executable: it never needs them.
+    run = subprocess.run(
+        [sys.executable, "-c", IMPORT_SCRIPT], capture_output=True, text=True, timeout=300
+    )
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split("\n")[:2] == ["[]", "[]"]
 
 
 def test_a_program_that_cannot_be_exported_falls_back(tmp_path):

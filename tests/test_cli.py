@@ -183,9 +183,15 @@ def test_solve_with_a_tip_force_matches_the_python_api(runs, test_robot):
 
 
 def test_second_solve_gives_the_same_json_from_the_cache(runs):
-    # The fixture's call stored the exported program (tests/conftest.py points the cache at
-    # .pytest_cache); this one runs it, and prints exactly the same record.
+    # The fixture's call stored the exported program and its executable (tests/conftest.py
+    # points the cache at .pytest_cache); this one runs the executable, and prints exactly
+    # the same record.
     first = json.loads(ok(runs("solve"))[0])
+    cache = os.environ.get("CANNULA_JAX_CACHE_DIR")
+    stored = {}
+    if cache and importlib.util.find_spec("flatbuffers") is not None:
+        stored = {p: p.stat().st_mtime_ns for p in pathlib.Path(cache).glob("compiled/cli-solve-*")}
+        assert stored, "the first call should have stored its executable"
     run = subprocess.run(
         CANNULA + runs.commands["solve"],
         cwd=runs.out,
@@ -195,9 +201,10 @@ def test_second_solve_gives_the_same_json_from_the_cache(runs):
     )
     second = json.loads(ok((run.returncode, run.stdout, run.stderr))[0])
     assert second == first
-    cache = os.environ.get("CANNULA_JAX_CACHE_DIR")
-    if cache and importlib.util.find_spec("flatbuffers") is not None:
+    if stored:
         assert list((pathlib.Path(cache) / "exported").glob("cli-solve-*.jaxexport"))
+        # Loaded and run as it was: an executable that failed to load would be replaced.
+        assert {p: p.stat().st_mtime_ns for p in stored} == stored
 
 
 def test_workspace_npz_matches_the_python_api(runs, test_robot):
