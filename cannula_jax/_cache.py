@@ -261,7 +261,14 @@ def machine_key() -> str:
     cpu = platform.processor()
     with contextlib.suppress(OSError):
         with open("/proc/cpuinfo") as info:
-            cpu = "".join(line for line in info if line.startswith(("model name", "flags")))[:4096]
+            # The first core's model and flags (Linux; elsewhere the processor's name).
+            first = {}
+            for line in info:
+                name = line.split(":", 1)[0].strip()
+                if name in ("model name", "flags"):
+                    first.setdefault(name, line.strip())
+            if first:
+                cpu = repr(sorted(first.items()))
     devices = jax.devices()
     parts = [
         jax.default_backend(),
