@@ -219,13 +219,21 @@ def call_exported(fn, args, *, name: str, static, root):
         from ._compile import compiler_options
 
         program = jax.jit(exported.call, compiler_options=compiler_options()).lower(*args)
+        unserialisable = compiled_path.with_suffix(".none")
+        if unserialisable.exists():
+            return program.compile()(*args)  # from JAX's cache, as before `compiled/`
         # Compiled afresh, not fetched from JAX's cache: an executable that JAX's cache
         # loaded serialises without its kernels (jax 0.10.2: "Function ... not found" when
         # the stored one runs).
         with _without_jax_cache():
             compiled = program.compile()
-        with contextlib.suppress(Exception):  # (not every executable can be serialised)
+        try:
             _store_compiled(compiled_path, compiled)
+        except Exception:
+            # Not every executable can be serialised: later calls take JAX's cache (the
+            # next one compiles once more, through it).
+            with contextlib.suppress(Exception):
+                _write_atomically(unserialisable, b"")
         return compiled(*args)
     except Exception:
         return None

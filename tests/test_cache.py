@@ -146,6 +146,18 @@ def test_exported_program_is_stored_reused_and_replaced_when_unreadable(tmp_path
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") + " ")
     call()
     assert (len(exports), len(_programs(tmp_path, "compiled"))) == (4, 4)
+
+    # An executable that cannot be serialised leaves a mark: later calls take JAX's cache.
+    def unserialisable(*args):
+        compiles.append(1)
+        raise ValueError("cannot serialise")
+
+    monkeypatch.setattr(_cache, "_store_compiled", unserialisable)
+    before = len(compiles)
+    call(static="v3")
+    assert len(compiles) == before + 1 and len(list((tmp_path / "compiled").glob("*.none"))) == 1
+    assert call(static="v3") is not None
+    assert len(compiles) == before + 1  # no second attempt
     # Turned off: the caller computes the ordinary way.
     assert call(root=None) is None
     monkeypatch.setenv("CANNULA_JAX_CACHE", "0")
