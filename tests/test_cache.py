@@ -161,7 +161,7 @@ def test_exported_program_is_stored_reused_and_replaced_when_unreadable(tmp_path
     # Turned off: the caller computes the ordinary way.
     assert call(root=None) is None
     monkeypatch.setenv("CANNULA_JAX_CACHE", "0")
-    assert call() is None and len(exports) == 4
+    assert call() is None and len(exports) == 5
 
 
 IMPORT_SCRIPT = r"""
