@@ -20,8 +20,8 @@ off):
   (`jax.experimental.serialize_executable`), named by the program's hash and
   [`machine_key`][] (the backend, XLA's flags, the host CPU). A second process loads and
   runs it: it neither lowers the exported program again nor looks it up in `jax/`, which
-  took 0.3 s of a 2.8 s second `cannula solve` (measured in turn against the code
-  before; the load itself, about 0.8 s on the paper robot, is XLA's parsing of the
+  took 0.24 s of a 3.07 s second `cannula solve` (medians, in turn against the code
+  before; the load itself, 0.7--0.9 s on the paper robot, is XLA's parsing of the
   program). An unreadable or unloadable executable is compiled again from `exported/`.
 
 Both caches are trusted code, as JAX's documentation warns for its own: do not point them
