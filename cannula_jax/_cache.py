@@ -22,7 +22,9 @@ off):
   runs it: it neither lowers the exported program again nor looks it up in `jax/`, which
   took 0.24 s of a 3.07 s second `cannula solve` (medians, in turn against the code
   before; the load itself, 0.7--0.9 s on the paper robot, is XLA's parsing of the
-  program). An unreadable or unloadable executable is compiled again from `exported/`.
+  program). An unreadable or unloadable executable is compiled again from `exported/`;
+  where one cannot be serialised, or loads but does not run, a `.none` file beside it
+  sends later calls to JAX's cache instead.
 
 Both caches are trusted code, as JAX's documentation warns for its own: do not point them
 at a folder that others can write to.
@@ -199,12 +201,17 @@ def call_exported(fn, args, *, name: str, static, root):
 
         key = program_key(name, static, args)
         compiled_path = pathlib.Path(root) / "compiled" / f"{name}-{key}-{machine_key()}.xla"
+        unserialisable = compiled_path.with_suffix(".none")
         compiled = _load_compiled(compiled_path)
         if compiled is not None:
             try:
                 return compiled(*args)
             except Exception:
-                compiled_path.unlink(missing_ok=True)  # it loads but does not run: replace it
+                # It loads but does not run: take JAX's cache from now on (a stored
+                # executable that fails so would most likely fail again).
+                compiled_path.unlink(missing_ok=True)
+                with contextlib.suppress(Exception):
+                    _write_atomically(unserialisable, b"")
         path = pathlib.Path(root) / "exported" / f"{name}-{key}.jaxexport"
         exported = None
         if path.exists():
@@ -219,7 +226,6 @@ def call_exported(fn, args, *, name: str, static, root):
         from ._compile import compiler_options
 
         program = jax.jit(exported.call, compiler_options=compiler_options()).lower(*args)
-        unserialisable = compiled_path.with_suffix(".none")
         if unserialisable.exists():
             return program.compile()(*args)  # from JAX's cache, as before `compiled/`
         # Compiled afresh, not fetched from JAX's cache: an executable that JAX's cache

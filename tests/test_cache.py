@@ -158,10 +158,23 @@ def test_exported_program_is_stored_reused_and_replaced_when_unreadable(tmp_path
     assert len(compiles) == before + 1 and len(list((tmp_path / "compiled").glob("*.none"))) == 1
     assert call(static="v3") is not None
     assert len(compiles) == before + 1  # no second attempt
+    # One that loads but does not run is dropped for JAX's cache, with the same result.
+    monkeypatch.setattr(_cache, "_store_compiled", counting_store)
+    call(static="v4")
+    marks = set((tmp_path / "compiled").glob("*.none"))
+
+    def broken(*args):
+        raise RuntimeError("does not run")
+
+    load = _cache._load_compiled
+    monkeypatch.setattr(_cache, "_load_compiled", lambda path: broken if path.exists() else None)
+    assert call(static="v4") is not None
+    assert len(set((tmp_path / "compiled").glob("*.none")) - marks) == 1
+    monkeypatch.setattr(_cache, "_load_compiled", load)
     # Turned off: the caller computes the ordinary way.
     assert call(root=None) is None
     monkeypatch.setenv("CANNULA_JAX_CACHE", "0")
-    assert call() is None and len(exports) == 5
+    assert call() is None and len(exports) == 6
 
 
 IMPORT_SCRIPT = r"""
