@@ -20,9 +20,10 @@ uncorrelated with the rest; the registration returned is
 $R = \exp(\hat\phi) R_0$, $t = \bar y + \delta - R\bar p$.
 
 **Method.** Levenberg--Marquardt (`optimistix.LevenbergMarquardt`) on the residual vector
-(in mm), all measurements at once (`vmap` over them). Its Jacobian is exact: `jax.jacfwd`
-through [`solve`][], whose derivatives come from the implicit-function theorem at each
-equilibrium. The Jacobian is formed once per evaluation and handed to the solver as a
+(in mm), all measurements at once (`vmap` over them). Its Jacobian is exact: the tip
+poses' derivatives come from the implicit function theorem at each equilibrium, in one
+forward-mode integration per measurement (as [`tip_jacobian`][]'s), and the rest of the map
+by forward mode. The Jacobian is formed once per evaluation and handed to the solver as a
 matrix (`_with_jacobian`), so that the damped steps it tries cost no further solves, and it
 is at hand for the statistics at the end.
 
@@ -60,6 +61,8 @@ import numpy as np
 from ._compile import jit
 from ._custom_types import Array, ArrayLike, Float
 from ._integrator import FixedSteps, static_substeps
+from ._jacobian import _unknowns, implicit_pose_derivatives
+from ._loads import make_loads
 from ._parameters import Model, ParameterMap, build_model, parse_fit
 from ._registration import Registration, kabsch, rotation_from_vector, rotation_vector
 from ._robot import Robot
@@ -218,13 +221,27 @@ class _Problem(eqx.Module):
 
     def observe(self, model: Model, solutions: Solution):
         """Predicted tracked points `(m, 3)` and tip frames `(m, 3, 3)`, tracker frame."""
+        return self.observe_pose(model, solutions.tip_position, solutions.tip_rotation)
+
+    def observe_pose(self, model: Model, tips, frames):
+        """As `observe`, from the tip positions `(m, 3)` and frames `(m, 3, 3)`."""
         reg = self.registration(model)
-        tips = solutions.tip_position + solutions.tip_rotation @ model.tip_offset
-        return reg(tips), reg.rotation @ solutions.tip_rotation
+        return reg(tips + frames @ model.tip_offset), reg.rotation @ frames
+
+    def rows(self, model: Model, tips, frames):
+        """The weighted residuals in mm (orientation rows: mm through
+        `orientation_weight`) of the tip poses `tips`, `frames` under `model`."""
+        predicted, frames = self.observe_pose(model, tips, frames)
+        rows = [self.measured - predicted]
+        if self.measured_rotations is not None:
+            error = rotation_vector(jnp.swapaxes(frames, -1, -2) @ self.measured_rotations)
+            rows.append(self.orientation_weight * error)
+        r = jnp.concatenate(rows, axis=1) * self.sqrt_weights[:, None]
+        return r.reshape(-1) / _UNIT
 
     def residuals(self, z, warm: Solution):
-        """Weighted residuals in mm (orientation rows: mm through `orientation_weight`)
-        and the equilibria, each measurement warm-started from its equilibrium in `warm`."""
+        """Weighted residuals (see `rows`) and the equilibria, each measurement
+        warm-started from its equilibrium in `warm`."""
         model = self.model(z)
         kwargs = _solve_keywords(self.options, model)
 
@@ -232,13 +249,46 @@ class _Problem(eqx.Module):
             return _solve_one(model, a, b, guess, kwargs, branch="nearest")
 
         solutions = jax.vmap(one)(self.rotations, self.translations, warm)
-        predicted, frames = self.observe(model, solutions)
-        rows = [self.measured - predicted]
-        if self.measured_rotations is not None:
-            error = rotation_vector(jnp.swapaxes(frames, -1, -2) @ self.measured_rotations)
-            rows.append(self.orientation_weight * error)
-        r = jnp.concatenate(rows, axis=1) * self.sqrt_weights[:, None]
-        return r.reshape(-1) / _UNIT, solutions
+        return self.rows(model, solutions.tip_position, solutions.tip_rotation), solutions
+
+    def jacobian(self, z, solutions: Solution):
+        r"""The Jacobian of `residuals` with respect to `z`, at its equilibria `solutions`.
+
+        Each tip pose's derivatives come from the implicit function theorem at its root, in
+        one integration pushed forward in the directions of $(z, x)$ (as [`tip_jacobian`][]
+        does for the actuation), not from forward mode through `solve`, whose branch search,
+        closing pass and stability margin would carry the tangents too (a program about
+        twice the size, and a second solve per measurement). The rest of the map (offsets,
+        tracked point, registration) is differentiated by forward mode, with the poses'
+        derivatives put in as tangents."""
+        integrator = self.options.get("integrator", FixedSteps())
+        dtype = z.dtype
+        loaded = make_loads("calibrate", self.robot, *self.load_keywords(self.model(z)), dtype)
+
+        def inputs(z, a, b):
+            model = self.model(z)
+            loads = make_loads("calibrate", model.robot, *self.load_keywords(model), dtype)
+            return model.robot, a + model.rotation_offset, b + model.translation_offset, loads
+
+        def derivatives(a, b, solution):
+            x = _unknowns(solution, self.model(z).robot, loaded is not None)
+            return implicit_pose_derivatives(integrator, lambda z: inputs(z, a, b), z, x)
+
+        dp, dR = jax.vmap(derivatives)(self.rotations, self.translations, solutions)
+        tips, frames = solutions.tip_position, solutions.tip_rotation
+
+        def linearised(w):
+            # The poses' values at z, with tangents dp (w - z), dR (w - z).
+            d = w - z
+            return self.rows(self.model(w), tips + dp @ d, frames + dR @ d)
+
+        return jax.jacfwd(linearised)(z)
+
+    def load_keywords(self, model: Model):
+        """`(tip_force, tip_moment, gravity)` of every solve under `model` (None if not
+        given)."""
+        kwargs = _solve_keywords(self.options, model)
+        return tuple(kwargs.get(key) for key in _LOAD_KEYWORDS)
 
 
 @jax.custom_jvp
@@ -256,23 +306,20 @@ def _with_jacobian_jvp(primals, tangents):
 def _evaluate(problem: _Problem, z, warm, best):
     """Residuals (mm), their Jacobian with respect to `z` and the equilibria.
 
-    Two passes: the equilibria first, then, only if every measurement found one and the
-    cost is no worse than `best` (else the trial is rejected anyway), the Jacobian,
-    warm-started from them (one Newton step each). The first pass keeps a measurement
-    without equilibrium away from the derivatives, whose linear solves would stop the whole
-    batch on its NaNs.
+    The equilibria first, then, only if every measurement found one and the cost is no
+    worse than `best` (else the trial is rejected anyway), the Jacobian at them
+    (`_Problem.jacobian`: one integration per measurement, no further solve). The first
+    pass keeps a measurement without equilibrium away from the derivatives, whose linear
+    solves would stop the whole batch on its NaNs.
     """
     r0, solutions0 = problem.residuals(z, warm)
     finite = jnp.all(jnp.isfinite(r0))
     worth = finite & (0.5 * jnp.sum(r0**2) <= best)
 
     def with_jacobian():
-        J, (r, solutions) = jax.jacfwd(
-            lambda z: (lambda out: (out[0], out))(problem.residuals(z, solutions0)),
-            has_aux=True,
-        )(z)
-        ok = jnp.all(jnp.isfinite(J)) & jnp.all(jnp.isfinite(r))
-        return jnp.where(ok, r, jnp.nan), jnp.where(ok, J, 0.0), solutions
+        J = problem.jacobian(z, solutions0)
+        ok = jnp.all(jnp.isfinite(J))
+        return jnp.where(ok, r0, jnp.nan), jnp.where(ok, J, 0.0), solutions0
 
     def without():
         # NaN makes the trial's cost NaN: optimistix rejects it. A finite but worse cost

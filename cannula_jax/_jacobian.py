@@ -47,7 +47,7 @@ def _vee_of_skew_part(W: Float[Array, "3 3 k"]) -> Float[Array, "3 k"]:
     return 0.5 * jnp.stack([W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]])
 
 
-def _tip_pose_and_conditions(robot, integrator, rotation, translation, loads, x):
+def _tip_pose_and_conditions(robot, rotation, translation, loads, integrator, x):
     """Tip position, rotation and the tip conditions for unknowns `x`, one integration."""
     field = Field(robot, translation, loads)
     secs = stacked_sections(robot, translation, loads)
@@ -56,22 +56,30 @@ def _tip_pose_and_conditions(robot, integrator, rotation, translation, loads, x)
     return end.position, end.frame @ rotation_z(end.twist[0]), conditions(field, end)
 
 
-def _implicit_pose_jacobian(robot, integrator, build, q, x, tip_rotation):
-    """$J = d(p, \\theta)/dq$ at the root `x`, where `build(q)` gives `(rotation,
-    translation, loads)`."""
+def implicit_pose_derivatives(integrator, build, q, x):
+    """The derivatives $dp/dq$ `(3, m)` and $dR/dq$ `(3, 3, m)` of the tip pose at the root
+    `x` of the tip conditions, where `build(q)` gives `(robot, rotation, translation,
+    loads)`: one integration from $(q, x)$ pushed forward in all $m + \\dim x$ directions,
+    then the chain rule with $dx/dq = -c_x^{-1} c_q$ (see the module docstring)."""
     m = q.shape[0]
     z = jnp.concatenate([q, x])
-    dp, dR, dc = jax.jacfwd(
-        lambda z: _tip_pose_and_conditions(robot, integrator, *build(z[:m]), z[m:])
-    )(z)
+    pose_and_conditions = lambda z: _tip_pose_and_conditions(*build(z[:m]), integrator, z[m:])  # noqa: E731
+    dp, dR, dc = jax.jacfwd(pose_and_conditions)(z)
     dx = -jnp.linalg.solve(dc[:, m:], dc[:, :m])
-    dp = dp[:, :m] + dp[:, m:] @ dx
-    dR = dR[..., :m] + dR[..., m:] @ dx
+    return dp[:, :m] + dp[:, m:] @ dx, dR[..., :m] + dR[..., m:] @ dx
+
+
+def _implicit_pose_jacobian(robot, integrator, build, q, x, tip_rotation):
+    """$J = d(p, \theta)/dq$ at the root `x`, where `build(q)` gives `(rotation,
+    translation, loads)`."""
+    dp, dR = implicit_pose_derivatives(integrator, lambda q: (robot, *build(q)), q, x)
     omega = _vee_of_skew_part(jnp.einsum("ijk,lj->ilk", dR, tip_rotation))
     return jnp.concatenate([dp, omega], axis=0)
 
 
 def _unknowns(sol: Solution, robot, loaded):
+    """The shooting unknowns at `sol`'s root (twist rates, and under loads the base
+    bending moment over $\\sum E_iI_i$, as `_shooting` scales it)."""
     zeta = sol.base_twist_rate
     if not loaded:
         return zeta

@@ -84,19 +84,6 @@ def test_tip_jacobian_matches_central_differences(
     assert np.all(error < 1e-6), f"relative error per column {error}"
 
 
-def test_jacrev_of_solve_agrees_with_tip_jacobian(helical_robot):
-    # Reverse mode through solve's implicit adjoint against tip_jacobian's forward-mode
-    # implicit differentiation (jacfwd = jacrev for solve itself is tested in test_api).
-    rotation, translation = jnp.array([0.3, -0.8]), jnp.array([-0.08, -0.03])
-
-    def tip(q):
-        return cj.solve(helical_robot, q[:2], q[2:], branch="nearest").tip_position
-
-    reverse = jax.jacrev(tip)(jnp.concatenate([rotation, translation]))
-    J = cj.tip_jacobian(helical_robot, rotation, translation)
-    assert_close("tip_jacobian rows 0-2", J[:3], reverse, atol=1e-10)
-
-
 def test_jacobian_is_finite_at_and_near_a_tube_end_passing_a_curvature_transition(
     test_robot, pose_fn
 ):
@@ -174,26 +161,44 @@ def _with_design(robot, x):
     return eqx.tree_at(lambda r: r.tubes[0].outer_diameter, robot, x[3])
 
 
+DESIGN_ROTATION = jnp.array([0.4, -1.3, 2.0])
+DESIGN_TRANSLATION = jnp.array([-0.12, -0.10, -0.08])
+#: The weights of the scalar differentiated: tip x, y, z, energy, stability margin.
+WEIGHTS = jnp.array([1.0, 2.0, 3.0, 10.0, 1e-3])
+
+
 @eqx.filter_jit
-def _design_scalar(robot, x):
-    # A scalar mixing the tip, the energy and the stability margin of the Solution.
-    sol = cj.solve(
-        _with_design(robot, x),
-        jnp.array([0.4, -1.3, 2.0]),
-        jnp.array([-0.12, -0.10, -0.08]),
-        throw=False,
-        branch="nearest",
-    )
-    tip = sol.tip_position @ jnp.array([1.0, 2.0, 3.0])
-    return tip + 10.0 * sol.energy + 1e-3 * sol.stability_margin
+def _design_outputs(robot, x, q):
+    # The tip, the energy and the stability margin of the Solution.
+    sol = cj.solve(_with_design(robot, x), q[:3], q[3:], throw=False, branch="nearest")
+    return jnp.concatenate([sol.tip_position, sol.energy[None], sol.stability_margin[None]])
 
 
-def test_design_gradients_match_central_differences(test_robot):
+@pytest.fixture(scope="module")
+def reverse(test_robot):
+    # One reverse-mode program (solve's implicit adjoint, the closing pass, the margin's
+    # tangent pass) serves both tests below: d(outputs)/d(design, actuation).
     x = jnp.array([25.0, 0.20, 65e9, 0.92e-3])
-    grad = np.asarray(jax.grad(lambda x: _design_scalar(test_robot, x))(x))
+    q = jnp.concatenate([DESIGN_ROTATION, DESIGN_TRANSLATION])
+    by_design, by_actuation = eqx.filter_jit(jax.jacrev(_design_outputs, argnums=(1, 2)))(
+        test_robot, x, q
+    )
+    return x, q, np.asarray(by_design), np.asarray(by_actuation)
+
+
+def test_design_gradients_match_central_differences(test_robot, reverse):
+    x, q, by_design, _ = reverse
+    grad = np.asarray(WEIGHTS) @ by_design
+    scalar = lambda x: WEIGHTS @ _design_outputs(test_robot, x, q)  # noqa: E731
     for k, (name, h) in enumerate(zip(DESIGN, STEPS)):
-        fd = (
-            _design_scalar(test_robot, x.at[k].add(h)) - _design_scalar(test_robot, x.at[k].add(-h))
-        ) / (2 * h)
+        fd = (scalar(x.at[k].add(h)) - scalar(x.at[k].add(-h))) / (2 * h)
         assert abs(grad[k] - float(fd)) <= 1e-5 * abs(float(fd)), (name, grad[k], float(fd))
         assert abs(grad[k]) > 0, name
+
+
+def test_jacrev_of_solve_agrees_with_tip_jacobian(test_robot, reverse):
+    # Reverse mode through solve's implicit adjoint against tip_jacobian's forward-mode
+    # implicit differentiation (jacfwd = jacrev for solve itself is tested in test_api).
+    x, q, _, by_actuation = reverse
+    J = cj.tip_jacobian(_with_design(test_robot, x), q[:3], q[3:])
+    assert_close("tip_jacobian rows 0-2", J[:3], by_actuation[:3], atol=1e-10)
