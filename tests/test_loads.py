@@ -783,11 +783,25 @@ def test_boundary_form_is_the_hessian_of_the_potential_energy(robot):
         elastic, work = _shooting.total_energy(field, x, end)
         return elastic - work
 
-    expected = jax.hessian(potential)(x)
-    shot = _shooting.shoot(
-        field, rotation, x, secs, integrator, substeps, tangents=True, kinematics=True
-    )
-    H = _shooting.boundary_form(field, shot.end, shot.tangents, shot.jacobian)
-    # Measured: 5e-9 relative (the root's tolerance).
+    # Central differences of the exact gradient (forward mode): 5 s to trace and compile,
+    # where the exact Hessian took 21 s (forward over forward) to 34 s (jax.hessian).
+    gradient = jax.jit(jax.jacfwd(potential))
+    h = 1e-5 * jnp.maximum(jnp.abs(x), 1.0)
+    columns = [
+        (gradient(x.at[j].add(h[j])) - gradient(x.at[j].add(-h[j]))) / (2 * h[j])
+        for j in range(x.size)
+    ]
+    expected = jnp.stack(columns, axis=1)
+
+    @jax.jit
+    def form(x):
+        shot = _shooting.shoot(
+            field, rotation, x, secs, integrator, substeps, tangents=True, kinematics=True
+        )
+        return _shooting.boundary_form(field, shot.end, shot.tangents, shot.jacobian)
+
+    H = form(x)
+    # Measured: 9.6e-8 relative, the same with h = 1e-4, 2e-5, 1e-5 and with the exact
+    # Hessian (forward over forward): the root's tolerance, not the differences.
     assert_close("H", H, expected, atol=1e-6 * float(jnp.max(jnp.abs(expected))))
     assert np.all(np.linalg.eigvalsh(np.asarray(H)) > 0) and sol.stable

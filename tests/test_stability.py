@@ -86,8 +86,9 @@ def test_margin_gradient_matches_closed_form():
         ).stability_margin
 
     # Forward mode (one tangent) compiles faster than reverse here; both go through the
-    # implicit adjoint of the root find.
-    grad = jax.jacfwd(margin)(jnp.asarray(kappa))
+    # implicit adjoint of the root find. Jitted whole: 24 s to trace and compile, where
+    # the eager jacfwd (the jvp of solve's own jit, compiled alone) took 33 s.
+    grad = jax.jit(jax.jacfwd(margin))(jnp.asarray(kappa))
     root = np.sqrt(1.3)
     np.testing.assert_allclose(grad, -np.sin(root * kappa * 0.1) * root * 0.1, rtol=1e-6)
 
