@@ -70,7 +70,7 @@ def implicit_pose_derivatives(integrator, build, q, x):
 
 
 def _implicit_pose_jacobian(robot, integrator, build, q, x, tip_rotation):
-    """$J = d(p, \theta)/dq$ at the root `x`, where `build(q)` gives `(rotation,
+    """$J = d(p, \\theta)/dq$ at the root `x`, where `build(q)` gives `(rotation,
     translation, loads)`."""
     dp, dR = implicit_pose_derivatives(integrator, lambda q: (robot, *build(q)), q, x)
     omega = _vee_of_skew_part(jnp.einsum("ijk,lj->ilk", dR, tip_rotation))
