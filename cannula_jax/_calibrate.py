@@ -61,13 +61,13 @@ import numpy as np
 from ._compile import jit
 from ._custom_types import Array, ArrayLike, Float
 from ._integrator import FixedSteps, static_substeps
-from ._jacobian import _unknowns, implicit_pose_derivatives
+from ._jacobian import implicit_pose_derivatives
 from ._loads import make_loads
 from ._parameters import Model, ParameterMap, build_model, parse_fit
 from ._registration import Registration, kabsch, rotation_from_vector, rotation_vector
 from ._robot import Robot
 from ._solution import Solution
-from ._solve import solve
+from ._solve import solve, unknowns_from_guess
 
 #: Residuals are handed to the solver in mm, so that its tolerances read in mm.
 _UNIT = 1e-3
@@ -263,7 +263,6 @@ class _Problem(eqx.Module):
         derivatives put in as tangents."""
         integrator = self.options.get("integrator", FixedSteps())
         dtype = z.dtype
-        loaded = make_loads("calibrate", self.robot, *self.load_keywords(self.model(z)), dtype)
 
         def inputs(z, a, b):
             model = self.model(z)
@@ -271,7 +270,8 @@ class _Problem(eqx.Module):
             return model.robot, a + model.rotation_offset, b + model.translation_offset, loads
 
         def derivatives(a, b, solution):
-            x = _unknowns(solution, self.model(z).robot, loaded is not None)
+            robot, _, _, loads = inputs(z, a, b)
+            x = unknowns_from_guess(robot, solution, loads is not None, dtype)
             return implicit_pose_derivatives(integrator, lambda z: inputs(z, a, b), z, x)
 
         dp, dR = jax.vmap(derivatives)(self.rotations, self.translations, solutions)

@@ -39,7 +39,7 @@ from ._precurvature import _concrete
 from ._robot import Robot
 from ._shooting import conditions, shoot, stacked_sections
 from ._solution import RESULTS, ConvergenceError, Solution
-from ._solve import check_actuation, check_guess, solve
+from ._solve import check_actuation, check_guess, solve, unknowns_from_guess
 from ._vector_field import Field, rotation_z
 
 
@@ -77,16 +77,6 @@ def _implicit_pose_jacobian(robot, integrator, build, q, x, tip_rotation):
     return jnp.concatenate([dp, omega], axis=0)
 
 
-def _unknowns(sol: Solution, robot, loaded):
-    """The shooting unknowns at `sol`'s root (twist rates, and under loads the base
-    bending moment over $\\sum E_iI_i$, as `_shooting` scales it)."""
-    zeta = sol.base_twist_rate
-    if not loaded:
-        return zeta
-    scale = sum(t.bending_stiffness for t in robot.tubes)
-    return jnp.concatenate([zeta, sol.base_moment[:2] / scale])
-
-
 @jit
 def jacobian_and_solution(
     robot, rotation, translation, guess, options: dict, loads: Loads | None = None
@@ -106,7 +96,7 @@ def jacobian_and_solution(
     n = robot.num_tubes
     # No stop_gradient: differentiating J itself (with respect to the design or the
     # actuation) stays exact, since x carries the solve's implicit derivatives.
-    x = jnp.where(sol.converged, _unknowns(sol, robot, loads is not None), 0.0)
+    x = jnp.where(sol.converged, unknowns_from_guess(robot, sol, loads is not None, dtype), 0.0)
     q = jnp.concatenate([rotation, translation])
     J = _implicit_pose_jacobian(
         robot, integrator, lambda q: (q[:n], q[n:], loads), q, x, sol.tip_rotation
@@ -201,7 +191,7 @@ def _compliance(robot, rotation, translation, loads, guess, options):
     rotation = jnp.asarray(rotation, dtype)
     translation = jnp.asarray(translation, dtype)
     sol = _solve_with(robot, rotation, translation, loads, guess, options)
-    x = jnp.where(sol.converged, _unknowns(sol, robot, True), 0.0)
+    x = jnp.where(sol.converged, unknowns_from_guess(robot, sol, True, dtype), 0.0)
     wrench = jnp.concatenate([loads.tip_force, loads.tip_moment])
 
     def build(w):
