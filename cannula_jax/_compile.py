@@ -45,14 +45,19 @@ def compiler_options(throughput: bool = False) -> dict:
     **Returns:** a dict for `jax.jit(..., compiler_options=...)`: the classic CPU emitter
     (`{"xla_cpu_use_fusion_emitters": False}`) where the installed jaxlib has that option,
     and on the CPU, unless `throughput`, LLVM optimisation level 1
-    (`"xla_backend_optimization_level": 1`); `{}` where the jaxlib knows neither. Decided
-    once per process, by compiling a one-element program with them (a jaxlib that does not
-    know an option refuses it at compile time; then each is tried alone).
+    (`"xla_backend_optimization_level": 1`); `{}` where the jaxlib knows neither. An
+    optimisation level that `XLA_FLAGS` names (`--xla_backend_optimization_level=N`) is
+    left to apply: a compile option would override it. Decided once per process (XLA reads
+    `XLA_FLAGS` once too), by compiling a one-element program with them (a jaxlib that
+    does not know an option refuses it at compile time; then each is tried alone).
     """
+    import os
+
     import jax
 
     wanted = dict(_PREFERRED)
-    if not throughput and jax.default_backend() == "cpu":
+    level_given = _flag_values(os.environ.get("XLA_FLAGS", ""), "xla_backend_optimization_level")
+    if not throughput and jax.default_backend() == "cpu" and not level_given:
         wanted.update(_LATENCY)
     # One probe for all of them where the jaxlib takes them (each costs a compile, about
     # 50 ms on a 2-core machine, on every command-line call).

@@ -94,12 +94,23 @@ if hasattr(os, "sched_getaffinity"):
 print(json.dumps(dict(took=took, flags=os.environ["XLA_FLAGS"], cores=sorted(cores),
     threads=len(os.listdir("/proc/self/task")) if cores else 0,
     tip=sol.tip_position.tolist(), margin=float(sol.stability_margin),
-    jacobian=cj.tip_jacobian(robot, a, b).tolist())))
+    jacobian=cj.tip_jacobian(robot, a, b).tolist(), options=cj.compiler_options())))
 """
+
+
+def test_an_optimisation_level_in_xla_flags_is_left_to_apply():
+    # This process's XLA_FLAGS name a level (conftest sets 0): no compile option overrides it.
+    assert "--xla_backend_optimization_level=" in os.environ["XLA_FLAGS"]
+    assert "xla_backend_optimization_level" not in cj.compiler_options()
+    # Without one the latency programs get level 1 (the loop-kernel child below runs so).
 
 
 def test_loop_kernels_give_the_same_equilibrium_and_only_before_jax_starts(test_robot):
     root = pathlib.Path(__file__).parent.parent
+    # The child without the tests' optimisation level: the library's own options apply.
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = " ".join(f for f in flags if "xla_backend_optimization_level" not in f)
     done = subprocess.run(
         [sys.executable, "-c", LOOP_KERNEL_SCRIPT],
         check=True,
@@ -107,8 +118,13 @@ def test_loop_kernels_give_the_same_equilibrium_and_only_before_jax_starts(test_
         capture_output=True,
         text=True,
         timeout=600,
+        env=env,
     )
     child = json.loads(done.stdout.strip().splitlines()[-1])
+    if jax.default_backend() == "cpu" and cj._compile._accepts(
+        {"xla_backend_optimization_level": 1}
+    ):
+        assert child["options"]["xla_backend_optimization_level"] == 1
     assert child["took"] is True
     assert "xla_cpu_small_while_loop_byte_threshold=1000000" in child["flags"]
     if hasattr(os, "sched_getaffinity"):

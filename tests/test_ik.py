@@ -29,7 +29,13 @@ def reachable(test_robot):
 
 
 def _ik(robot, targets):
-    solve_all = jax.jit(jax.vmap(lambda p: cj.inverse_kinematics(robot, p)))
+    # At XLA's optimisation level 2, not the tests' level 0: the vmapped IK runs its Newton
+    # loops in lockstep, and at level 0 they ran 7x slower (measured on 14 targets: compile
+    # 26 s + run 27 s at level 0, 36 s + 4 s at level 2).
+    options = {**cj.compiler_options(), "xla_backend_optimization_level": 2}
+    solve_all = jax.jit(
+        jax.vmap(lambda p: cj.inverse_kinematics(robot, p)), compiler_options=options
+    )
     return targets, solve_all(jnp.asarray(targets))
 
 
