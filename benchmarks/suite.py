@@ -185,6 +185,19 @@ def fresh_process_memory(key, count, seed):
     return json_from_script(MEMORY_SCRIPT, key, count, dtype, seed)
 
 
+def pose_fields(sol):
+    """The tip pose, the flags and the base torques of a solution: what a control loop or an
+    inverse-kinematics step reads (not the backbone, not the error estimate)."""
+    return (
+        sol.tip_position,
+        sol.tip_rotation,
+        sol.converged,
+        sol.stable,
+        sol.stability_margin,
+        sol.base_torque,
+    )
+
+
 def case(robot, base_translation, spread, fixed_rotation, size, seed):
     out = {}
     fixed_translation = jnp.asarray(base_translation)
@@ -208,6 +221,20 @@ def case(robot, base_translation, spread, fixed_rotation, size, seed):
     )
     sol = compiled(a0, fixed_translation)
     out["single_tip_mm"] = (1e3 * np.asarray(sol.tip_position)).tolist()
+    # What a loop that reads only the tip pose, the flags and the base torques pays: under
+    # the caller's `jit` XLA drops the work of what is not returned (here the error
+    # estimate's two finer passes and the backbone). Side by side with the whole solution.
+    pose = jit(lambda a, b: pose_fields(cj.solve(robot, a, b, throw=False)))
+    pose_compiled = pose.lower(a0, fixed_translation).compile()
+    jax.block_until_ready(pose_compiled(a0, fixed_translation))
+    (pose_median, _), (whole_median, _) = timed_side_by_side(
+        [pose_compiled, compiled], a0, fixed_translation, repeats=size["repeats"]
+    )
+    out["pose_only_ms"] = 1e3 * pose_median
+    out["whole_over_pose_only"] = whole_median / pose_median
+    out["pose_only_tip_diff_m"] = float(
+        np.max(np.abs(np.asarray(pose_compiled(a0, fixed_translation)[0]) - sol.tip_position))
+    )
 
     # --- tip Jacobian ------------------------------------------------------------------
     if hasattr(cj, "tip_jacobian"):
@@ -542,6 +569,11 @@ def table(res):
         (
             "cj.solve from Python, median (p10)",
             f"{res['direct_ms']:.3f} ({res['direct_p10_ms']:.3f}) ms",
+        ),
+        (
+            "tip pose and flags only (solve / it)",
+            f"{res['pose_only_ms']:.3f} ms ({res['whole_over_pose_only']:.2f}x), tip diff "
+            f"{res['pose_only_tip_diff_m']:.1e} m",
         ),
         (
             "tip Jacobian / solve",
