@@ -53,7 +53,7 @@ def _starts(robot, rotations, translations, loads, shifts, scales, integrator):
         substeps = integrator.substeps(robot)
         P, Q = coefficients(field, secs, integrator, substeps)
         phi0 = actuator_angles(field, rotation)
-        grid = jax.vmap(lambda d: rigid_guess(field, P, Q, phi0 + d))(shifts)
+        grid = rigid_guess(field, P, Q, phi0[None, :] + shifts)
         grid = (scales[:, None, None] * grid[None]).reshape(-1, field.n)
         if field.loaded:
             grid = jnp.concatenate([grid, jnp.zeros((grid.shape[0], 2), grid.dtype)], axis=1)

@@ -141,32 +141,43 @@ def _closed_form_coefficients(field, secs):
     return jnp.sum(scale * jnp.cos(angle), axis=0), jnp.sum(scale * jnp.sin(angle), axis=0)
 
 
+def _over(coefficient, ndim: int):
+    """A per-tube `(n,)` or per-pair `(n, n)` coefficient of one configuration with unit
+    trailing axes up to `ndim` axes, so that it broadcasts over the starts; one given per
+    start (with the starts' trailing axes already) is returned as it is."""
+    return coefficient.reshape(coefficient.shape + (1,) * (ndim - coefficient.ndim))
+
+
 def bending_terms(P, Q, phi, stored: bool = False):
-    r"""$\nabla E_b$, $\nabla^2E_b$ and $E_b$ (up to its constant) at the angles `phi`, a list
-    of $n$ arrays of any one shape (every entry its own array, so that many points are
-    evaluated elementwise on contiguous vectors):
+    r"""$\nabla E_b$, $\nabla^2E_b$ and $E_b$ (up to its constant) at the angles `phi`,
+    `(n, ...)` (any trailing axes: many points at once, elementwise on contiguous vectors):
+    `(n, ...)`, `(n, n, ...)` and `(...)` arrays, where
 
     $$\frac{\partial E_b}{\partial\phi_i} = \sum_j P_{ij}\sin(\phi_i - \phi_j) +
     Q_{ij}\cos(\phi_i - \phi_j),\qquad \frac{\partial^2 E_b}{\partial\phi_i\partial\phi_k}
     = \delta_{ik}\sum_{j\ne i}A_{ij} - (1 - \delta_{ik})A_{ik},$$
 
-    with $A_{ij} = P_{ij}\cos(\phi_i-\phi_j) - Q_{ij}\sin(\phi_i - \phi_j)$.
+    with $A_{ij} = P_{ij}\cos(\phi_i-\phi_j) - Q_{ij}\sin(\phi_i - \phi_j)$. `P`, `Q`:
+    `(n, n)`, or `(n, n, ...)` with the angles' trailing axes (one configuration per start).
 
-    With `stored`, the $2n$ cosines and sines are stored once (`computed_once`): every
-    entry that reads them is fused on its own and would otherwise compute them again."""
-    R = range(len(phi))
-    c = [jnp.cos(v) for v in phi]
-    sn = [jnp.sin(v) for v in phi]
+    Written over `(n, n, ...)` arrays, not entry by entry: the $n^2$ entries as arrays of
+    their own were a tenth of the four-tube robot's traced `solve` (and its compile). With
+    `stored`, the cosines and sines are stored once (`computed_once`): every entry that
+    reads them is fused on its own and would otherwise compute them again."""
+    n, lead = phi.shape[0], phi.ndim - 1
+    P, Q = _over(P, 2 + lead), _over(Q, 2 + lead)
+    c, sn = jnp.cos(phi), jnp.sin(phi)
     if stored:
-        trig = computed_once(jnp.stack(jnp.broadcast_arrays(*c, *sn)))
-        c, sn = [trig[i] for i in R], [trig[len(phi) + i] for i in R]
+        trig = computed_once(jnp.stack([c, sn]))
+        c, sn = trig[0], trig[1]
     # cos and sin of the differences from n cosines and sines.
-    cos = [[c[i] * c[j] + sn[i] * sn[j] for j in R] for i in R]
-    sin = [[sn[i] * c[j] - c[i] * sn[j] for j in R] for i in R]
-    A = [[P[i, j] * cos[i][j] - Q[i, j] * sin[i][j] for j in R] for i in R]
-    gradient = [sum(P[i, j] * sin[i][j] + Q[i, j] * cos[i][j] for j in R) for i in R]
-    hessian = [[sum(A[i][j] for j in R if j != i) if k == i else -A[i][k] for k in R] for i in R]
-    energy = -0.5 * sum(A[i][j] for i in R for j in R if j != i)
+    cos = c[:, None] * c[None, :] + sn[:, None] * sn[None, :]
+    sin = sn[:, None] * c[None, :] - c[:, None] * sn[None, :]
+    eye = _over(jnp.eye(n, dtype=phi.dtype), 2 + lead)
+    A = (P * cos - Q * sin) * (1.0 - eye)
+    gradient = jnp.sum(P * sin + Q * cos, axis=1)
+    hessian = eye * jnp.sum(A, axis=1)[:, None] - A
+    energy = -0.5 * jnp.sum(A, axis=(0, 1))
     return gradient, hessian, energy
 
 
@@ -188,21 +199,25 @@ def grid_bending_energy(P, Q, phi0, relative: np.ndarray):
     if not pairs:
         return jnp.zeros(relative.shape[0], phi0.dtype)
     r = np.stack([relative[:, i] - relative[:, j] for i, j in pairs], axis=1)
+    first, second = (np.asarray(index) for index in zip(*pairs))
     c, sn = jnp.cos(phi0), jnp.sin(phi0)
-    a, b = [], []
-    for i, j in pairs:
-        cos, sin = c[i] * c[j] + sn[i] * sn[j], sn[i] * c[j] - c[i] * sn[j]
-        a.append(P[i, j] * cos - Q[i, j] * sin)
-        b.append(P[i, j] * sin + Q[i, j] * cos)
+    # The pairs' a and b from (n, n) arrays, not pair by pair (a tenth as many operations
+    # to trace on four tubes).
+    cos = c[:, None] * c[None, :] + sn[:, None] * sn[None, :]
+    sin = sn[:, None] * c[None, :] - c[:, None] * sn[None, :]
+    a = (P * cos - Q * sin)[first, second]
+    b = (P * sin + Q * cos)[first, second]
     dtype = phi0.dtype
     cos_r, sin_r = jnp.asarray(np.cos(r), dtype), jnp.asarray(np.sin(r), dtype)
-    return -0.5 * (cos_r @ jnp.stack(a) - sin_r @ jnp.stack(b))
+    return -0.5 * (cos_r @ a - sin_r @ b)
 
 
 def rigid_guess(field, P, Q, phi):
-    r"""$\zeta^{(0)}(\phi) = -\nabla E_b(\phi) / GJ$."""
-    gradient, _, _ = bending_terms(P, Q, [phi[i] for i in range(phi.shape[0])])
-    return -jnp.stack(gradient) / field.GJ
+    r"""$\zeta^{(0)}(\phi) = -\nabla E_b(\phi) / GJ$ at the `(..., n)` angles `phi` (any
+    leading axes: elementwise, not through `vmap`, whose batching of the terms doubled
+    their tracing)."""
+    gradient, _, _ = bending_terms(P, Q, jnp.moveaxis(phi, -1, 0))
+    return -jnp.moveaxis(gradient, 0, -1) / field.GJ.reshape((1,) * (phi.ndim - 1) + (-1,))
 
 
 def actuator_angles(field, rotation):
@@ -321,30 +336,30 @@ def grid_minima(values, count: int):
 
 
 def _lumped_terms(P, Q, phi0, spring, d):
-    r"""Gradient, Hessian (lists of arrays) and value of $E_L$ at the offsets `d` (a list of
-    $n$ arrays) from $\phi^0$. `P[i, j]`, `Q[i, j]`, `phi0[i]` and `spring[i]` are scalars
-    (one configuration) or arrays of the shape of `d[i]` (one entry per start)."""
-    R = range(len(d))
-    gb, Hb, Eb = bending_terms(P, Q, [phi0[i] + d[i] for i in R], stored=True)
-    g = [spring[i] * d[i] + gb[i] for i in R]
-    H = [[Hb[i][k] + (spring[i] if k == i else 0.0) for k in R] for i in R]
-    return g, H, Eb + sum(0.5 * spring[i] * d[i] ** 2 for i in R)
+    r"""Gradient `(n, ...)`, Hessian `(n, n, ...)` and value `(...)` of $E_L$ at the offsets
+    `d` (`(n, ...)`) from $\phi^0$. `P`, `Q` (`(n, n)`), `phi0` and `spring` (`(n,)`) are
+    those of one configuration, or have the trailing axes of `d` (one entry per start)."""
+    lead = d.ndim - 1
+    phi0, spring = _over(phi0, 1 + lead), _over(spring, 1 + lead)
+    gb, Hb, Eb = bending_terms(P, Q, phi0 + d, stored=True)
+    eye = _over(jnp.eye(d.shape[0], dtype=d.dtype), 2 + lead)
+    return spring * d + gb, Hb + eye * spring[:, None], Eb + 0.5 * jnp.sum(spring * d**2, axis=0)
 
 
 def lumped_newton(P, Q, phi0, spring, lipschitz, d, iterations: int = 12):
-    r"""`iterations` safeguarded Newton steps on $E_L$ from the offsets `d` (a list of $n$
-    arrays, each entry its own array over the starts, so that the search is elementwise
-    work on contiguous vectors). The coefficients are scalars or per-start arrays, as in
-    `_lumped_terms`; `lipschitz` bounds $\nabla^2 E_L$ (the gradient step where the
-    Hessian is not positive definite). Steps are clipped to 0.5 rad."""
-    n = len(d)
+    r"""`iterations` safeguarded Newton steps on $E_L$ from the offsets `d` (`(n, starts)`:
+    each tube's offsets one contiguous vector over the starts, so that the search is
+    elementwise work). The coefficients are those of one configuration or per-start
+    arrays, as in `_lumped_terms`; `lipschitz` bounds $\nabla^2 E_L$ (the gradient step
+    where the Hessian is not positive definite). Steps are clipped to 0.5 rad. Returns the
+    `(n, starts)` ends."""
+    n = d.shape[0]
     R = range(n)
 
     def newton(d, _):
         g, H, _ = _lumped_terms(P, Q, phi0, spring, d)
         # Stored once: the elimination and the pivots read each entry many times.
-        entries = jnp.broadcast_arrays(*g, *[entry for row in H for entry in row])
-        flat = computed_once(jnp.stack(entries))
+        flat = computed_once(jnp.concatenate([g, H.reshape((n * n,) + g.shape[1:])]))
         g, H = [flat[i] for i in R], [[flat[n + i * n + k] for k in R] for i in R]
         # The step is taken only where the Hessian is positive definite, which the same
         # elimination (without pivoting) tells.
@@ -353,9 +368,9 @@ def lumped_newton(P, Q, phi0, spring, lipschitz, d, iterations: int = 12):
         for value in step:
             ok = ok & jnp.isfinite(value)
         step = [jnp.where(ok, st, gi / lipschitz) for st, gi in zip(step, g)]
-        return [di - jnp.clip(st, -0.5, 0.5) for di, st in zip(d, step)], None
+        return d - jnp.clip(jnp.stack(step), -0.5, 0.5), None
 
-    return jax.lax.scan(newton, list(d), None, length=iterations)[0]
+    return jax.lax.scan(newton, d, None, length=iterations)[0]
 
 
 def lumped_grid(field, rotation, P, Q):
@@ -417,10 +432,11 @@ def lumped_select(P, Q, phi0, spring, real, ends, count: int):
     row that is not `real` is never one), lowest first: `(phi, valid)` as in
     [`lumped_minima`][]."""
     n = phi0.shape[0]
-    g, H, energies = _lumped_terms(P, Q, phi0, spring, [ends[:, i] for i in range(n)])
+    g, H, energies = _lumped_terms(P, Q, phi0, spring, ends.T)
     scale = jnp.max(spring)
-    settled = jnp.max(jnp.abs(jnp.stack(g)), axis=0) < 1e-6 * scale
-    minimum = real & (smallest_pivot(H) > 0) & settled
+    settled = jnp.max(jnp.abs(g), axis=0) < 1e-6 * scale
+    minimum = real & (smallest_pivot([[H[i, k] for k in range(n)] for i in range(n)]) > 0)
+    minimum = minimum & settled
     order = stable_order(jnp.where(minimum, energies, jnp.inf))
     ends, minimum = ends[order], minimum[order]
     # A minimum is new unless an earlier (lower) one lies within 0.05 rad of it.
@@ -443,10 +459,8 @@ def lumped_minima(field, rotation, P, Q, count: int, iterations: int = 12):
     or $\phi^0$ if Newton found none).
     """
     phi0, spring, lipschitz, starts, real = lumped_setup(field, rotation, P, Q, count)
-    d = lumped_newton(
-        P, Q, phi0, spring, lipschitz, [starts[:, i] for i in range(field.n)], iterations
-    )
-    return lumped_select(P, Q, phi0, spring, real, jnp.stack(d, axis=1), count)
+    d = lumped_newton(P, Q, phi0, spring, lipschitz, starts.T, iterations)
+    return lumped_select(P, Q, phi0, spring, real, d.T, count)
 
 
 def lumped_newton_compacted(P, Q, phi0, spring, lipschitz, starts, real, iterations: int = 12):
@@ -476,16 +490,10 @@ def lumped_newton_compacted(P, Q, phi0, spring, lipschitz, starts, real, iterati
         config = slots // S
         per = lambda v: jnp.moveaxis(v[config], 0, -1)  # noqa: E731 (..., width) per start
         d = lumped_newton(
-            per(P),
-            per(Q),
-            per(phi0),
-            per(spring),
-            lipschitz[config],
-            [ends[slots, i] for i in range(n)],
-            iterations,
+            per(P), per(Q), per(phi0), per(spring), lipschitz[config], ends[slots].T, iterations
         )
         target = jnp.where(taken, slots, B * S)
-        return ends.at[target].set(jnp.stack(d, axis=1), mode="drop")
+        return ends.at[target].set(d.T, mode="drop")
 
     rounds = (total + B - 1) // B
 
@@ -707,7 +715,7 @@ def _table(field, rotation, secs, integrator, active, P, Q, phi, valid, polish, 
     phi0 = actuator_angles(field, rotation)
     shifts = jnp.asarray(retry_shifts(field.n, phi0.dtype))
     angles = jnp.concatenate([phi, phi0[None, :] + shifts])
-    zetas = jax.vmap(lambda p: rigid_guess(field, P, Q, p))(angles)
+    zetas = rigid_guess(field, P, Q, angles)
     if field.loaded:
         moment = jnp.broadcast_to(base_moment_guess(field), (zetas.shape[0], 2))
         zetas = jnp.concatenate([zetas, moment], axis=1)

@@ -100,12 +100,9 @@ class _Options(eqx.Module):
 
 def _search(inputs):
     """The branch choice for one configuration, without derivatives: `(x, aux)`."""
-    robot, rotation, translation, loads, guess, options = inputs[:6]
-    actuation_ok, parameters_ok, rotation, field, secs = prepare(
-        robot, rotation, translation, loads
-    )
+    field, rotation, secs, ok, guess, options = inputs[:6]
     integrator = options.integrator
-    substeps = options.substeps_for(robot)
+    substeps = options.substeps_for(field.robot)
     if options.warm and options.branch == "nearest":
         # Newton from the warm start only: no other start is ever needed.
         table, primary, slots = guess[None], jnp.zeros((), int), 0
@@ -118,7 +115,7 @@ def _search(inputs):
         lambda e, scale: (field.scaled(scale), rotation, secs),
         table[None],
         primary[None],
-        (actuation_ok & parameters_ok)[None],
+        ok[None],
         warm=options.warm,
         branch=options.branch,
         primary_slots=slots,
@@ -138,9 +135,9 @@ def _search(inputs):
 def _conditions_at(x, aux, inputs):
     """The tip conditions at `x`: the equation whose root `_search` finds."""
     del aux
-    robot, rotation, translation, loads, _, options = inputs[:6]
-    _, _, rotation, field, secs = prepare(robot, rotation, translation, loads)
-    end = shoot(field, rotation, x, secs, options.integrator, options.substeps_for(robot)).end
+    field, rotation, secs, _, _, options = inputs[:6]
+    substeps = options.substeps_for(field.robot)
+    end = shoot(field, rotation, x, secs, options.integrator, substeps).end
     return conditions(field, end)
 
 
@@ -164,6 +161,11 @@ def _solve_core(
     import optimistix as optx
 
     options = _Options(integrator, rtol, atol, max_steps, branch, guess is not None, substeps)
+    # Once, for the search, its derivatives and the pass at the root: the field and the
+    # sections carry the derivatives of the robot, the actuation and the loads.
+    actuation_ok, parameters_ok, rotation, field, secs = prepare(
+        robot, rotation, translation, loads
+    )
     # The branch is chosen by a search that is not differentiated (a while loop cannot be
     # reverse-differentiated, and its iterates are no business of the derivatives); the
     # root gets its derivatives from the implicit function theorem on the tip conditions
@@ -171,11 +173,8 @@ def _solve_core(
     x, found = optx.ImplicitAdjoint().apply(
         _search,
         _conditions_at,
-        (robot, rotation, translation, loads, guess, options),
+        (field, rotation, secs, actuation_ok & parameters_ok, guess, options),
         frozenset(),
-    )
-    actuation_ok, parameters_ok, rotation, field, secs = prepare(
-        robot, rotation, translation, loads
     )
     robot, translation = field.robot, field.translation
     substeps = options.substeps_for(robot)

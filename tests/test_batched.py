@@ -298,14 +298,11 @@ def test_block_start_tables_are_the_per_configuration_tables(test_robot):
             return (P, Q) + _guess.lumped_setup(field, rotation, P, Q, PRIMARY_STARTS)
 
         P, Q, phi0, spring, lipschitz, starts, real = jax.vmap(setup)(jnp.arange(12))
-        rows = [starts[..., i].reshape(-1) for i in range(3)]
+        rows = starts.reshape(-1, 3).T
         per = lambda v: jnp.moveaxis(jnp.repeat(v, starts.shape[1], axis=0), 0, -1)  # noqa: E731
-        every = jnp.stack(
-            _guess.lumped_newton(
-                per(P), per(Q), per(phi0), per(spring), jnp.repeat(lipschitz, starts.shape[1]), rows
-            ),
-            axis=1,
-        ).reshape(starts.shape)
+        every = _guess.lumped_newton(
+            per(P), per(Q), per(phi0), per(spring), jnp.repeat(lipschitz, starts.shape[1]), rows
+        ).T.reshape(starts.shape)
         # All rows real: more than half the rounds, so the one round over all rows.
         full = _guess.lumped_newton_compacted(
             P, Q, phi0, spring, lipschitz, starts, jnp.ones_like(real)
