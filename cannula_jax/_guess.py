@@ -65,6 +65,7 @@ and its compilation took about 2 s longer.
 import dataclasses
 import functools
 import itertools
+import operator
 
 import jax
 import jax.numpy as jnp
@@ -175,10 +176,19 @@ def bending_terms(P, Q, phi, stored: bool = False):
     sin = sn[:, None] * c[None, :] - c[:, None] * sn[None, :]
     eye = _over(jnp.eye(n, dtype=phi.dtype), 2 + lead)
     A = (P * cos - Q * sin) * (1.0 - eye)
-    gradient = jnp.sum(P * sin + Q * cos, axis=1)
-    hessian = eye * jnp.sum(A, axis=1)[:, None] - A
-    energy = -0.5 * jnp.sum(A, axis=(0, 1))
+    # Sums over j as additions of slices, not reductions: they fuse with the terms (a
+    # reduction over the middle axis of a batch's (n, n, starts) is a slower kernel of its
+    # own on XLA:CPU).
+    gradient = _sum_over_second(P * sin + Q * cos)
+    row = _sum_over_second(A)
+    hessian = eye * row[:, None] - A
+    energy = -0.5 * sum(row[i] for i in range(n))
     return gradient, hessian, energy
+
+
+def _sum_over_second(x):
+    """`jnp.sum(x, axis=1)` for a short second axis, as additions."""
+    return functools.reduce(operator.add, [x[:, j] for j in range(x.shape[1])])
 
 
 def grid_bending_energy(P, Q, phi0, relative: np.ndarray):
@@ -193,23 +203,28 @@ def grid_bending_energy(P, Q, phi0, relative: np.ndarray):
     $b_{ij} = P_{ij}\sin\Delta_{ij} + Q_{ij}\cos\Delta_{ij}$: $n$ cosines and sines per
     configuration and a product with constant tables, where evaluating $E_b$ point by point
     takes $2n$ transcendental functions per point (up to 30 % of the start table's time,
-    measured on four tubes)."""
+    measured on four tubes). $P$ is symmetric and $Q$ antisymmetric (`coefficients`), so
+    the terms of $(i, j)$ and $(j, i)$ are equal, and the sum runs over $i < j$ only,
+    $E_b = -\sum_{i<j}(a_{ij}\cos r_{ij} - b_{ij}\sin r_{ij})$: half the products."""
     n = phi0.shape[0]
-    pairs = [(i, j) for i in range(n) for j in range(n) if i != j]
-    if not pairs:
+    if n < 2:
         return jnp.zeros(relative.shape[0], phi0.dtype)
-    r = np.stack([relative[:, i] - relative[:, j] for i, j in pairs], axis=1)
-    first, second = (np.asarray(index) for index in zip(*pairs))
+    upper = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    r = np.stack([relative[:, i] - relative[:, j] for i, j in upper], axis=1)
     c, sn = jnp.cos(phi0), jnp.sin(phi0)
-    # The pairs' a and b from (n, n) arrays, not pair by pair (a tenth as many operations
-    # to trace on four tubes).
+    # a and b over (n, n) arrays, not pair by pair (a tenth as many operations to trace on
+    # four tubes), then the upper triangle's entries stacked: XLA:CPU turns the product
+    # with a stack of entries into elementwise work, but keeps a slow `dot` for a gather
+    # or a concatenation of rows (measured: 4x and 5x slower in a batch).
     cos = c[:, None] * c[None, :] + sn[:, None] * sn[None, :]
     sin = sn[:, None] * c[None, :] - c[:, None] * sn[None, :]
-    a = (P * cos - Q * sin)[first, second]
-    b = (P * sin + Q * cos)[first, second]
+    a = P * cos - Q * sin
+    b = P * sin + Q * cos
+    a = jnp.stack([a[i, j] for i, j in upper])
+    b = jnp.stack([b[i, j] for i, j in upper])
     dtype = phi0.dtype
     cos_r, sin_r = jnp.asarray(np.cos(r), dtype), jnp.asarray(np.sin(r), dtype)
-    return -0.5 * (cos_r @ a - sin_r @ b)
+    return -(cos_r @ a - sin_r @ b)
 
 
 def rigid_guess(field, P, Q, phi):
@@ -343,7 +358,9 @@ def _lumped_terms(P, Q, phi0, spring, d):
     phi0, spring = _over(phi0, 1 + lead), _over(spring, 1 + lead)
     gb, Hb, Eb = bending_terms(P, Q, phi0 + d, stored=True)
     eye = _over(jnp.eye(d.shape[0], dtype=d.dtype), 2 + lead)
-    return spring * d + gb, Hb + eye * spring[:, None], Eb + 0.5 * jnp.sum(spring * d**2, axis=0)
+    springs = spring * d**2
+    energy = Eb + 0.5 * functools.reduce(operator.add, [springs[i] for i in range(d.shape[0])])
+    return spring * d + gb, Hb + eye * spring[:, None], energy
 
 
 def lumped_newton(P, Q, phi0, spring, lipschitz, d, iterations: int = 12):
