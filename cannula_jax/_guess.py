@@ -179,16 +179,18 @@ def bending_terms(P, Q, phi, stored: bool = False):
     # Sums over j as additions of slices, not reductions: they fuse with the terms (a
     # reduction over the middle axis of a batch's (n, n, starts) is a slower kernel of its
     # own on XLA:CPU).
-    gradient = _sum_over_second(P * sin + Q * cos)
-    row = _sum_over_second(A)
+    gradient = _add_along(P * sin + Q * cos, 1)
+    row = _add_along(A, 1)
     hessian = eye * row[:, None] - A
-    energy = -0.5 * sum(row[i] for i in range(n))
+    energy = -0.5 * _add_along(row, 0)
     return gradient, hessian, energy
 
 
-def _sum_over_second(x):
-    """`jnp.sum(x, axis=1)` for a short second axis, as additions."""
-    return functools.reduce(operator.add, [x[:, j] for j in range(x.shape[1])])
+def _add_along(x, axis: int):
+    """`jnp.sum(x, axis)` for a short axis, as additions of its slices (they fuse with the
+    terms; see [`bending_terms`][])."""
+    index = (slice(None),) * axis
+    return functools.reduce(operator.add, [x[index + (j,)] for j in range(x.shape[axis])])
 
 
 def grid_bending_energy(P, Q, phi0, relative: np.ndarray):
@@ -358,8 +360,7 @@ def _lumped_terms(P, Q, phi0, spring, d):
     phi0, spring = _over(phi0, 1 + lead), _over(spring, 1 + lead)
     gb, Hb, Eb = bending_terms(P, Q, phi0 + d, stored=True)
     eye = _over(jnp.eye(d.shape[0], dtype=d.dtype), 2 + lead)
-    springs = spring * d**2
-    energy = Eb + 0.5 * functools.reduce(operator.add, [springs[i] for i in range(d.shape[0])])
+    energy = Eb + 0.5 * _add_along(spring * d**2, 0)
     return spring * d + gb, Hb + eye * spring[:, None], energy
 
 
