@@ -285,7 +285,10 @@ class FixedSteps(AbstractIntegrator):
         num_stages = len(b)
         while num_stages > 1 and b[num_stages - 1] == 0.0:
             num_stages -= 1
-        f = _scaled(field, lower, upper)
+        # Traced once for the stages' identical shapes, then inlined (the same program):
+        # without it every stage traces the field (with the variational equations)
+        # again; 0.3 s of the four-tube robot's 1.8 s trace and lowering of `solve`.
+        f = jax.jit(_scaled(field, lower, upper), inline=True)
         points = self.points_per_section
         dtype = jnp.result_type(lower)
         keep = (lambda y: y) if saved is None else saved
