@@ -251,10 +251,17 @@ def closing_pass(
     Without loads the pass has no tangents: the search's last Newton step, one step before
     the root (accepted within $10^4$ tolerances of it), has the margin and the Jacobian, the
     margin to about $10^{-6}$ relative, far below what decides a sign; the margin's
-    derivatives are those at the root (`_margin_at_root`). With loads that step has only
-    the focal determinant, and this pass reads the boundary form (see `_shooting.shoot`).
+    derivatives are those at the root (`_margin_at_root`), and the pass's loops are those
+    of an undifferentiated pass whatever `differentiable` says (`_backbone`: its derivative
+    is a differentiable pass). With loads that step has only the focal determinant, and
+    this pass reads the boundary form (see `_shooting.shoot`), with the loops `differentiable`
+    asks for.
     """
     loaded = field.loaded
+    if not loaded:
+        end, saved = _backbone(field, rotation, x, secs, integrator, substeps, save, active)
+        margin = _margin_at_root(found["margin"], field, rotation, x, secs, integrator, substeps)
+        return end, saved, margin, found.get("jacobian")
     shot = shoot(
         field,
         rotation,
@@ -262,17 +269,52 @@ def closing_pass(
         secs,
         integrator,
         substeps,
-        tangents=loaded,
+        tangents=True,
         kinematics=True,
         energy=True,
         save=save,
         active=active,
         differentiable=differentiable,
     )
-    if loaded:
-        return shot.end, shot.saved, shot.margin, shot.jacobian
-    margin = _margin_at_root(found["margin"], field, rotation, x, secs, integrator, substeps)
-    return shot.end, shot.saved, margin, found.get("jacobian")
+    return shot.end, shot.saved, shot.margin, shot.jacobian
+
+
+def _backbone(field, rotation, x, secs, integrator, substeps, save, active):
+    """The unloaded closing pass, `(end, saved)`, with the loops of a pass that is not
+    differentiated (of dynamic length): a pass whose loops reverse-mode autodiff goes
+    through (static lengths, the surplus trips skipped) is traced only where the solution
+    is differentiated, as its derivative (as for `_margin_at_root`). Measured in one
+    process against the differentiable pass: the default `solve` 1.03x (paper robot) and
+    1.05x (four-tube robot) faster."""
+    # A static step count stays a Python int (an argument would become a traced one).
+    static = substeps if isinstance(substeps, int) else None
+
+    def run(field, rotation, x, secs, traced, differentiable):
+        shot = shoot(
+            field,
+            rotation,
+            x,
+            secs,
+            integrator,
+            traced if static is None else static,
+            kinematics=True,
+            energy=True,
+            save=save,
+            active=active,
+            differentiable=differentiable,
+        )
+        return shot.end, shot.saved
+
+    @jax.custom_jvp
+    def backbone(field, rotation, x, secs, traced):
+        return run(field, rotation, x, secs, traced, False)
+
+    @backbone.defjvp
+    def backbone_jvp(primals, tangents):
+        *args, traced = primals
+        return jax.jvp(lambda *a: run(*a, traced, True), tuple(args), tuple(tangents[: len(args)]))
+
+    return backbone(field, rotation, x, secs, substeps if static is None else None)
 
 
 def _margin_at_root(value, field, rotation, x, secs, integrator, substeps):
