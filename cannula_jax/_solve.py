@@ -284,8 +284,9 @@ def _backbone(field, rotation, x, secs, integrator, substeps, save, active):
     differentiated (of dynamic length): a pass whose loops reverse-mode autodiff goes
     through (static lengths, the surplus trips skipped) is traced only where the solution
     is differentiated, as its derivative (as for `_margin_at_root`). Measured in one
-    process against the differentiable pass: the default `solve` 1.03x (paper robot) and
-    1.05x (four-tube robot) faster."""
+    process against the differentiable pass (four comparisons, 2-core VM): the default
+    `solve` 1.01-1.09x (paper robot), 1.01-1.07x (staggered) and 0.99-1.06x (four tubes)
+    faster."""
     # A static step count stays a Python int (an argument would become a traced one).
     static = substeps if isinstance(substeps, int) else None
 
