@@ -22,6 +22,7 @@ each section then takes only the steps its own bending angle needs, at most thos
 """
 
 import abc
+import functools
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
@@ -118,8 +119,12 @@ def _axpy(y, h, ks, coefficients):
         return y
 
     def combine(y_leaf, *k_leaves):
-        total = sum(c * k for (c, _), k in zip(terms, k_leaves))
-        return y_leaf + h * total
+        # lax, not jnp: the same operations, traced without jnp's promotion logic
+        # (with six stages these combinations were a seventh of `solve`'s tracing).
+        dtype = y_leaf.dtype
+        products = [jax.lax.mul(np.asarray(c, dtype), k) for (c, _), k in zip(terms, k_leaves)]
+        total = functools.reduce(jax.lax.add, products)
+        return jax.lax.add(y_leaf, jax.lax.mul(jnp.asarray(h, dtype), total))
 
     return jtu.tree_map(combine, y, *[k for _, k in terms])
 
