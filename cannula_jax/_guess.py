@@ -239,7 +239,7 @@ def rigid_guess(field, P, Q, phi):
 
 def actuator_angles(field, rotation):
     r"""$\phi^0_i = \alpha_i + \int_0^{-\beta_i}\tau_i$: the untwisted base angles."""
-    return base_twist(field.robot, rotation, field.translation, jnp.zeros_like(rotation))
+    return base_twist(field, rotation, jnp.zeros_like(rotation))
 
 
 def relative_grid(num_tubes: int, per_tube: int) -> np.ndarray:

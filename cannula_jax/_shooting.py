@@ -134,15 +134,9 @@ def bending_scale(field: Field):
     return jnp.sum(field.EI)
 
 
-def base_twist(robot: Robot, rotation, translation, zeta):
+def base_twist(field: Field, rotation, zeta):
     r"""$\psi_i(0) = \alpha_i - \beta_i\zeta_i + \int_0^{-\beta_i}\tau_i$."""
-    builtin = jnp.stack(
-        [
-            tube.precurvature.torsion_integral(-translation[i]).astype(zeta.dtype)
-            for i, tube in enumerate(robot.tubes)
-        ]
-    )
-    return rotation - translation * zeta + builtin
+    return rotation - field.translation * zeta + field.twist_behind.astype(zeta.dtype)
 
 
 def start_state(field: Field, rotation, x, *, kinematics=False, energy=False, turn=False) -> State:
@@ -150,7 +144,7 @@ def start_state(field: Field, rotation, x, *, kinematics=False, energy=False, tu
     is the frame's rotation vector)."""
     n = field.n
     zeta = x[:n]
-    psi0 = base_twist(field.robot, rotation, field.translation, zeta)
+    psi0 = base_twist(field, rotation, zeta)
     zero = jnp.zeros_like(zeta[0])
     loaded = field.loaded
     # F(0) = I: the loads' components in F's axes start as their world components.

@@ -210,7 +210,7 @@ def _solve_core(
     bending = ys.moment if ys.moment is not None else jnp.zeros((twist.shape[0], 2), dtype)
     local = jnp.concatenate([bending, jnp.sum(torque, axis=-1, keepdims=True)], axis=-1)
     moment = jnp.einsum("kij,kj->ki", frame, local)
-    psi0 = base_twist(robot, rotation, translation, zeta)
+    psi0 = base_twist(field, rotation, zeta)
     out = outcome(field, x, end, found["converged"], actuation_ok, parameters_ok, rtol, atol)
     base_moment, converged = out["base_moment"], out["converged"]
     nan_unless = lambda v: jnp.where(converged, v, jnp.nan)  # noqa: E731

@@ -121,6 +121,9 @@ class Field(eqx.Module):
     GJ: TubeVector
     line_mass: TubeVector  # rho_i A_i, kg/m (0 where no density is known)
     tips: TubeVector  # arc length of each tube's tip, m
+    # The built-in twist behind s = 0, \int_0^{-beta_i} tau_i (once per field: every pass
+    # starts from it, see `_shooting.base_twist`).
+    twist_behind: TubeVector
 
     def __init__(self, robot: Robot, translation, loads: Loads | None = None):
         self.robot = robot
@@ -130,6 +133,13 @@ class Field(eqx.Module):
         self.GJ = robot.torsional_stiffness
         self.line_mass = jnp.stack([t.line_mass for t in robot.tubes])
         self.tips = tip_arc_lengths(robot, translation)
+        dtype = jnp.result_type(translation)
+        self.twist_behind = jnp.stack(
+            [
+                jnp.asarray(tube.precurvature.torsion_integral(-translation[i]), dtype)
+                for i, tube in enumerate(robot.tubes)
+            ]
+        )
 
     @property
     def n(self) -> int:
