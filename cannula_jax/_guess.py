@@ -149,6 +149,15 @@ def _over(coefficient, ndim: int):
     return coefficient.reshape(coefficient.shape + (1,) * (ndim - coefficient.ndim))
 
 
+def _pair_terms(P, Q, c, sn):
+    r"""$(a_{ij}, b_{ij}) = (P_{ij}\cos\Delta_{ij} - Q_{ij}\sin\Delta_{ij},\;
+    P_{ij}\sin\Delta_{ij} + Q_{ij}\cos\Delta_{ij})$ with $\Delta_{ij} = \phi_i - \phi_j$,
+    from the `(n, ...)` cosines `c` and sines `sn` of the angles: `(n, n, ...)` arrays."""
+    cos = c[:, None] * c[None, :] + sn[:, None] * sn[None, :]
+    sin = sn[:, None] * c[None, :] - c[:, None] * sn[None, :]
+    return P * cos - Q * sin, P * sin + Q * cos
+
+
 def bending_terms(P, Q, phi, stored: bool = False):
     r"""$\nabla E_b$, $\nabla^2E_b$ and $E_b$ (up to its constant) at the angles `phi`,
     `(n, ...)` (any trailing axes: many points at once, elementwise on contiguous vectors):
@@ -171,15 +180,13 @@ def bending_terms(P, Q, phi, stored: bool = False):
     if stored:
         trig = computed_once(jnp.stack([c, sn]))
         c, sn = trig[0], trig[1]
-    # cos and sin of the differences from n cosines and sines.
-    cos = c[:, None] * c[None, :] + sn[:, None] * sn[None, :]
-    sin = sn[:, None] * c[None, :] - c[:, None] * sn[None, :]
+    a, b = _pair_terms(P, Q, c, sn)
     eye = _over(jnp.eye(n, dtype=phi.dtype), 2 + lead)
-    A = (P * cos - Q * sin) * (1.0 - eye)
+    A = a * (1.0 - eye)
     # Sums over j as additions of slices, not reductions: they fuse with the terms (a
     # reduction over the middle axis of a batch's (n, n, starts) is a slower kernel of its
     # own on XLA:CPU).
-    gradient = _add_along(P * sin + Q * cos, 1)
+    gradient = _add_along(b, 1)
     row = _add_along(A, 1)
     hessian = eye * row[:, None] - A
     energy = -0.5 * _add_along(row, 0)
@@ -213,15 +220,11 @@ def grid_bending_energy(P, Q, phi0, relative: np.ndarray):
         return jnp.zeros(relative.shape[0], phi0.dtype)
     upper = [(i, j) for i in range(n) for j in range(i + 1, n)]
     r = np.stack([relative[:, i] - relative[:, j] for i, j in upper], axis=1)
-    c, sn = jnp.cos(phi0), jnp.sin(phi0)
     # a and b over (n, n) arrays, not pair by pair (a tenth as many operations to trace on
     # four tubes), then the upper triangle's entries stacked: XLA:CPU turns the product
     # with a stack of entries into elementwise work, but keeps a slow `dot` for a gather
     # or a concatenation of rows (measured: 4x and 5x slower in a batch).
-    cos = c[:, None] * c[None, :] + sn[:, None] * sn[None, :]
-    sin = sn[:, None] * c[None, :] - c[:, None] * sn[None, :]
-    a = P * cos - Q * sin
-    b = P * sin + Q * cos
+    a, b = _pair_terms(P, Q, jnp.cos(phi0), jnp.sin(phi0))
     a = jnp.stack([a[i, j] for i, j in upper])
     b = jnp.stack([b[i, j] for i, j in upper])
     dtype = phi0.dtype
