@@ -393,8 +393,22 @@ class FixedSteps(AbstractIntegrator):
 
             y, acc = carry
             first = ends_before(j.astype(dtype) / points)
-            y, acc, point = _loop(first, last + 1, per_point + 2, trip, (y, acc, y), differentiable)
-            return (y, acc), keep(point)
+            if differentiable:
+                # The trip off the trajectory even where it has zero length: its derivative
+                # with respect to the cuts (through `rest`) is the field there.
+                y, acc, point = _loop(first, last + 1, per_point + 2, trip, (y, acc, y), True)
+                return (y, acc), keep(point)
+            # Undifferentiated, a trip of zero length (a point that is a step end, e.g.
+            # every point of a section at its cap of steps) is not taken: it would leave
+            # the state as it is, at the cost of a step. The point's place in steps,
+            # (j + 1) nu / P, is exact where it is a whole number; `rest` can be a rounding
+            # error away from zero there.
+            place = ((j + 1).astype(dtype) * nu) / points
+            off = (rest != 0) & (place != last.astype(dtype))
+            y, acc, point = _loop(
+                first, last + off.astype(last.dtype), per_point + 2, trip, (y, acc, y), False
+            )
+            return (y, acc), keep(_select(off, point, y))
 
         (y1, acc), ys = jax.lax.scan(interval, (y0, acc), jnp.arange(points, dtype=jnp.int32))
         return y1, ys, acc
@@ -500,8 +514,10 @@ def integrate(
     - `active`: `(sections,)` booleans, not batched, saying which sections to integrate
       (the batched engine passes whether any element of its chunk has the section at
       non-zero length); default: every section of non-zero length.
-    - `differentiable`: whether reverse-mode autodiff must go through (inner loops of
-      static length); forward mode always does.
+    - `differentiable`: whether autodiff must go through (inner loops of static length,
+      masked). With False the loops are of dynamic length and nothing of zero length is
+      evaluated (sections, or trips to a saved point that is a step end), so no derivative
+      with respect to the cut points goes through; forward mode goes through the rest.
 
     Returns `(y1, saved or None, acc)`.
     """
@@ -539,8 +555,12 @@ def integrate(
             # zero length. Its points are all its start, already observed (the end of the
             # section before, or s = 0, where `acc0` is the observation), so `observe`
             # is not applied.
-            if not differentiable and not save:
-                return y, None, acc
+            if not differentiable:
+                # Nothing to evaluate where no derivative is taken: every point is the start.
+                ys = None
+                if save:
+                    ys = jtu.tree_map(lambda v: jnp.broadcast_to(v, (points,) + v.shape), keep(y))
+                return y, ys, acc
             length = section.upper - section.lower
             dy = f(section.lower, y)
             y1 = jtu.tree_map(lambda v, d: v + length * d, y, dy)
