@@ -76,7 +76,7 @@ from ._custom_types import Array, Float
 from ._integrator import FixedSteps, integrate, piecewise_angle
 from ._loads import combined_force
 from ._shooting import base_twist, chord_step, newton_step, smallest_pivot
-from ._vector_field import State
+from ._vector_field import State, unit_pair
 
 #: The share of a tube's length beyond s = 0 that its lumped torsion spring counts.
 CURVED_SHARE = 0.5
@@ -101,8 +101,7 @@ def coefficients(field, secs, integrator, substeps, active=None):
         d_rigid = field(s, rigid, section, rigid=True)
         kappa, _ = field.precurvature(s, section)
         w, total = field.weights(kappa, section)
-        norm = jax.lax.rsqrt(rigid.cos**2 + rigid.sin**2)
-        c, sn = rigid.cos * norm, rigid.sin * norm
+        c, sn = unit_pair(rigid.cos, rigid.sin)
         scale = w[:, None] * w[None, :] / total
         dP = scale * (c[:, None] * c[None, :] + sn[:, None] * sn[None, :])
         dQ = scale * (sn[:, None] * c[None, :] - c[:, None] * sn[None, :])

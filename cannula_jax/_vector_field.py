@@ -57,6 +57,8 @@ engine, `(lanes, n)`). The field integrates $\cos\psi_i$ and $\sin\psi_i$ direct
 no transcendental functions.
 """
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -176,7 +178,7 @@ class Field(eqx.Module):
     def weights(self, kappa, section: SectionData):
         r"""$w_i = E_iI_i\kappa_i$ over the tubes present, and $W = \sum E_iI_i$ (never 0)."""
         w = section.present * self.EI * kappa
-        total = jnp.sum(section.present * self.EI)
+        total = tube_sum(section.present * self.EI)
         # A zero-length section past the innermost tip has no tube at all.
         total = jnp.where(total > 0, total, jnp.ones_like(total))
         return w, total
@@ -187,22 +189,21 @@ class Field(eqx.Module):
         kappa, tau = self.precurvature(s, section)
         present = section.present
         w, total = self.weights(kappa, section)
-        # The exact solution keeps cos^2 + sin^2 = 1; a Runge-Kutta step does only to its
-        # order, and far from the root (huge twist rates) the amplitude can run away. The
-        # normalised pair changes nothing on the exact solution and keeps every Newton
-        # iterate finite.
-        norm = jax.lax.rsqrt(y.cos**2 + y.sin**2)
-        c, sn = y.cos * norm, y.sin * norm
-        mx, my = jnp.sum(w * c), jnp.sum(w * sn)
+        c, sn = unit_pair(y.cos, y.sin)
+        mx, my = tube_sum(w * c), tube_sum(w * sn)
         if y.moment is not None:
             mx, my = mx + y.moment[0], my + y.moment[1]
-        Mx, My = mx / total, my / total
+        # Products with reciprocals of what is fixed on the section: XLA:CPU fuses a
+        # product into each of its readers, but a division read more than once becomes a
+        # kernel of its own (one per stage, in a solve that is a few thousand kernels).
+        inverse = 1.0 / total
+        Mx, My = mx * inverse, my * inverse
         uy = -sn * Mx + c * My
-        rate = present * (tau if rigid else tau + y.torque / self.GJ)
+        rate = present * (tau if rigid else tau + y.torque * (1.0 / self.GJ))
         out = dict(cos=-y.sin * rate, sin=y.cos * rate, torque=-w * uy)
         F = y.frame
         if y.moment is not None:
-            axial = jnp.sum(y.torque)
+            axial = tube_sum(y.torque)
             mass = hanging_mass(self.line_mass, self.tips, present, s)
             nF = combined_force(y.force, y.gravity, mass)
             out["moment"] = jnp.stack([-My * axial + nF[1], Mx * axial - nF[0]])
@@ -230,13 +231,43 @@ class Field(eqx.Module):
             out["twist"] = rate
         if y.energy is not None:
             ux = c * Mx + sn * My
-            out["energy"] = jnp.sum(
+            out["energy"] = tube_sum(
                 present
-                * (0.5 * self.EI * ((ux - kappa) ** 2 + uy**2) + 0.5 * y.torque**2 / self.GJ)
+                * (0.5 * self.EI * ((ux - kappa) ** 2 + uy**2) + 0.5 * y.torque**2 * (1.0 / self.GJ))
             )
         if y.work is not None:
             out["work"] = nF[2]
         return State(**out)
+
+
+@jax.custom_jvp
+def _rsqrt(x):
+    return jax.lax.rsqrt(x)
+
+
+@_rsqrt.defjvp
+def _rsqrt_jvp(primals, tangents):
+    # d(x^-1/2) = -x^-3/2 dx / 2 by products of the value: JAX's own rule divides by x,
+    # and a division whose result is read twice is a kernel of its own (one per stage).
+    (x,), (dx,) = primals, tangents
+    r = jax.lax.rsqrt(x)
+    return r, -0.5 * (r * r * r) * dx
+
+
+def unit_pair(cos: TubeVector, sin: TubeVector) -> tuple[TubeVector, TubeVector]:
+    r"""$(\cos\psi_i, \sin\psi_i)$ from the integrated pair, normalised: the exact
+    solution keeps $\cos^2 + \sin^2 = 1$, a Runge--Kutta step only to its order, and far
+    from the root (huge twist rates) the amplitude can run away. The normalised pair
+    changes nothing on the exact solution and keeps every Newton iterate finite."""
+    norm = _rsqrt(cos**2 + sin**2)
+    return cos * norm, sin * norm
+
+
+def tube_sum(v: TubeVector) -> Scalar:
+    r"""$\sum_i v_i$ over the tubes, as additions of the entries: elementwise work that XLA
+    fuses into what reads it, where a reduction is a kernel of its own (a step of a single
+    solve is a few hundred small kernels, each paid for)."""
+    return functools.reduce(jnp.add, [v[i] for i in range(v.shape[0])])
 
 
 def hat(u: Float[Array, " 3"]) -> Float[Array, "3 3"]:
