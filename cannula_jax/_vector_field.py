@@ -233,7 +233,10 @@ class Field(eqx.Module):
             ux = c * Mx + sn * My
             out["energy"] = tube_sum(
                 present
-                * (0.5 * self.EI * ((ux - kappa) ** 2 + uy**2) + 0.5 * y.torque**2 * (1.0 / self.GJ))
+                * (
+                    0.5 * self.EI * ((ux - kappa) ** 2 + uy**2)
+                    + 0.5 * y.torque**2 * (1.0 / self.GJ)
+                )
             )
         if y.work is not None:
             out["work"] = nF[2]
