@@ -382,21 +382,24 @@ class FixedSteps(AbstractIntegrator):
                 # coincide, which leaves the state as it is): one `step` in the program
                 # instead of a second copy for the points (measured: 0.4--0.5 s of the
                 # four-tube robot's `solve` compile), the same backbone to the last bit.
-                y, acc, point = carry
+                # The state before the trip is carried along, so that the new state is
+                # read once (by two selects, XLA:CPU computed it twice in a single solve).
+                y, acc, _ = carry
                 off = k == last
                 start = jnp.where(off, reached, k.astype(dtype) * h)
                 length = jnp.where(off, rest, jnp.where(k == n - 1, last_h, h))
                 new = step(start, y, length)
                 if observe is not None:
                     acc = _select(off, acc, observe(new, acc))
-                return _select(off, y, new), acc, _select(off, new, point)
+                return new, acc, y
 
             y, acc = carry
             first = ends_before(j.astype(dtype) / points)
             if differentiable:
                 # The trip off the trajectory even where it has zero length: its derivative
-                # with respect to the cuts (through `rest`) is the field there.
-                y, acc, point = _loop(first, last + 1, per_point + 2, trip, (y, acc, y), True)
+                # with respect to the cuts (through `rest`) is the field there. The
+                # trajectory goes on from where that trip started.
+                point, acc, y = _loop(first, last + 1, per_point + 2, trip, (y, acc, y), True)
                 return (y, acc), keep(point)
             # Undifferentiated, a trip of zero length (a point that is a step end, e.g.
             # every point of a section at its cap of steps) is not taken: it would leave
@@ -405,10 +408,10 @@ class FixedSteps(AbstractIntegrator):
             # error away from zero there.
             place = ((j + 1).astype(dtype) * nu) / points
             off = (rest != 0) & (place != last.astype(dtype))
-            y, acc, point = _loop(
+            point, acc, before = _loop(
                 first, last + off.astype(last.dtype), per_point + 2, trip, (y, acc, y), False
             )
-            return (y, acc), keep(_select(off, point, y))
+            return (_select(off, before, point), acc), keep(point)
 
         (y1, acc), ys = jax.lax.scan(interval, (y0, acc), jnp.arange(points, dtype=jnp.int32))
         return y1, ys, acc
