@@ -57,8 +57,6 @@ engine, `(lanes, n)`). The field integrates $\cos\psi_i$ and $\sin\psi_i$ direct
 no transcendental functions.
 """
 
-import functools
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -178,7 +176,7 @@ class Field(eqx.Module):
     def weights(self, kappa, section: SectionData):
         r"""$w_i = E_iI_i\kappa_i$ over the tubes present, and $W = \sum E_iI_i$ (never 0)."""
         w = section.present * self.EI * kappa
-        total = tube_sum(section.present * self.EI)
+        total = jnp.sum(section.present * self.EI)
         # A zero-length section past the innermost tip has no tube at all.
         total = jnp.where(total > 0, total, jnp.ones_like(total))
         return w, total
@@ -190,7 +188,7 @@ class Field(eqx.Module):
         present = section.present
         w, total = self.weights(kappa, section)
         c, sn = unit_pair(y.cos, y.sin)
-        mx, my = tube_sum(w * c), tube_sum(w * sn)
+        mx, my = jnp.sum(w * c), jnp.sum(w * sn)
         if y.moment is not None:
             mx, my = mx + y.moment[0], my + y.moment[1]
         # Products with reciprocals of what is fixed on the section: XLA:CPU fuses a
@@ -203,7 +201,7 @@ class Field(eqx.Module):
         out = dict(cos=-y.sin * rate, sin=y.cos * rate, torque=-w * uy)
         F = y.frame
         if y.moment is not None:
-            axial = tube_sum(y.torque)
+            axial = jnp.sum(y.torque)
             mass = hanging_mass(self.line_mass, self.tips, present, s)
             nF = combined_force(y.force, y.gravity, mass)
             out["moment"] = jnp.stack([-My * axial + nF[1], Mx * axial - nF[0]])
@@ -231,7 +229,7 @@ class Field(eqx.Module):
             out["twist"] = rate
         if y.energy is not None:
             ux = c * Mx + sn * My
-            out["energy"] = tube_sum(
+            out["energy"] = jnp.sum(
                 present
                 * (
                     0.5 * self.EI * ((ux - kappa) ** 2 + uy**2)
@@ -264,13 +262,6 @@ def unit_pair(cos: TubeVector, sin: TubeVector) -> tuple[TubeVector, TubeVector]
     changes nothing on the exact solution and keeps every Newton iterate finite."""
     norm = _rsqrt(cos**2 + sin**2)
     return cos * norm, sin * norm
-
-
-def tube_sum(v: TubeVector) -> Scalar:
-    r"""$\sum_i v_i$ over the tubes, as additions of the entries: elementwise work that XLA
-    fuses into what reads it, where a reduction is a kernel of its own (a step of a single
-    solve is a few hundred small kernels, each paid for)."""
-    return functools.reduce(jnp.add, [v[i] for i in range(v.shape[0])])
 
 
 def hat(u: Float[Array, " 3"]) -> Float[Array, "3 3"]:
