@@ -1,11 +1,13 @@
 """Closed forms and identities that any correct solution obeys."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import assert_close, idealised_robot, rotation_z, tube
 
 import cannula_jax as cj
+from cannula_jax._vector_field import unit_pair
 
 
 def arc_tip(kappa, length, angle):
@@ -146,3 +148,17 @@ def test_defaults_stay_within_a_micrometre_on_a_long_strongly_curved_tube():
     robot = cj.Robot([tube(od=1e-3, id_=0.8e-3, length=length, precurvature=cj.Arc(kappa))])
     sol = cj.solve(robot, jnp.array([0.0]))
     assert_close("tip_position", sol.tip_position, arc_tip(kappa, length, 0.0), atol=1e-6)
+
+
+def test_the_normalised_pairs_derivative_is_the_closed_form():
+    # c = cos / r, s = sin / r with r^2 = cos^2 + sin^2 (the field's normalisation, whose
+    # derivative is written with products): dc = dcos / r - cos (cos dcos + sin dsin) / r^3.
+    cos, sin = jnp.array([1.1, -0.3, 0.02]), jnp.array([0.4, 1.2, -0.9])
+    dcos, dsin = jnp.array([0.3, -0.7, 0.5]), jnp.array([-0.2, 0.1, 0.8])
+    (c, s), (dc, ds) = jax.jvp(unit_pair, (cos, sin), (dcos, dsin))
+    r = np.hypot(cos, sin)
+    radial = (cos * dcos + sin * dsin) / r**3
+    assert_close("c", c, cos / r, atol=0.0, rtol=1e-14)
+    assert_close("s", s, sin / r, atol=0.0, rtol=1e-14)
+    assert_close("dc", dc, dcos / r - cos * radial, atol=0.0, rtol=1e-13)
+    assert_close("ds", ds, dsin / r - sin * radial, atol=0.0, rtol=1e-13)
