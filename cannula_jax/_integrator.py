@@ -397,20 +397,25 @@ class FixedSteps(AbstractIntegrator):
             first = ends_before(j.astype(dtype) / points)
             if differentiable:
                 # The trip off the trajectory even where it has zero length: its derivative
-                # with respect to the cuts (through `rest`) is the field there. The
-                # trajectory goes on from where that trip started.
-                point, acc, y = _loop(first, last + 1, per_point + 2, trip, (y, acc, y), True)
-                return (y, acc), keep(point)
-            # Undifferentiated, a trip of zero length (a point that is a step end, e.g.
-            # every point of a section at its cap of steps) is not taken: it would leave
-            # the state as it is, at the cost of a step. The point's place in steps,
-            # (j + 1) nu / P, is exact where it is a whole number; `rest` can be a rounding
-            # error away from zero there.
-            place = ((j + 1).astype(dtype) * nu) / points
-            off = (rest != 0) & (place != last.astype(dtype))
+                # with respect to the cuts (through `rest`) is the field there.
+                off = jnp.array(True)
+            else:
+                # Undifferentiated, a trip of zero length (a point that is a step end, e.g.
+                # every point of a section at its cap of steps) is not taken: it would leave
+                # the state as it is, at the cost of a step. The point's place in steps,
+                # (j + 1) nu / P, is exact where it is a whole number; `rest` can be a
+                # rounding error away from zero there.
+                place = ((j + 1).astype(dtype) * nu) / points
+                off = (rest != 0) & (place != last.astype(dtype))
             point, acc, before = _loop(
-                first, last + off.astype(last.dtype), per_point + 2, trip, (y, acc, y), False
+                first,
+                last + off.astype(last.dtype),
+                per_point + 2,
+                trip,
+                (y, acc, y),
+                differentiable,
             )
+            # After a trip off the trajectory, it goes on from where that trip started.
             return (_select(off, before, point), acc), keep(point)
 
         (y1, acc), ys = jax.lax.scan(interval, (y0, acc), jnp.arange(points, dtype=jnp.int32))

@@ -197,7 +197,8 @@ class Field(eqx.Module):
         inverse = 1.0 / total
         Mx, My = mx * inverse, my * inverse
         uy = -sn * Mx + c * My
-        rate = present * (tau if rigid else tau + y.torque * (1.0 / self.GJ))
+        compliance = 1.0 / self.GJ
+        rate = present * (tau if rigid else tau + y.torque * compliance)
         out = dict(cos=-y.sin * rate, sin=y.cos * rate, torque=-w * uy)
         F = y.frame
         if y.moment is not None:
@@ -231,10 +232,7 @@ class Field(eqx.Module):
             ux = c * Mx + sn * My
             out["energy"] = jnp.sum(
                 present
-                * (
-                    0.5 * self.EI * ((ux - kappa) ** 2 + uy**2)
-                    + 0.5 * y.torque**2 * (1.0 / self.GJ)
-                )
+                * (0.5 * self.EI * ((ux - kappa) ** 2 + uy**2) + 0.5 * y.torque**2 * compliance)
             )
         if y.work is not None:
             out["work"] = nF[2]
