@@ -266,32 +266,73 @@ def jit(fun=None, *, throughput: bool = False):
     return wrapper
 
 
-def computed_once(x):
-    """`x` (an array or a pytree of them), stored once where it is computed.
+def computed_once(fn, *args):
+    r"""`fn(*args)` (a pytree of arrays), computed where XLA:CPU stores each output once.
 
     XLA's CPU fusion puts an elementwise producer into every consumer fusion and, inside
     a fusion, recomputes it at every index that is read: a value read at its neighbours
-    (a grid's local minima) or by several reductions (repeated argmin) is recomputed each
-    time, transcendental functions and all. `optimization_barrier` does not stop this on
-    CPU (the barrier is expanded away before fusion), but a loop boundary does: `x` leaves
-    through a one-trip `while_loop`, whose trip count XLA cannot fold (it starts from a
-    runtime value: one trip, or none where the first leaf starts with NaN, which then
-    gives NaN everywhere). A pytree goes through one loop. Under `vmap` it is one loop for
-    the whole batch. Measured on the start table of `_guess` (its two uses in
-    `lumped_minima`, with the picks by argmin; 2 000 actuations vmapped, one core): 71 -> 42
-    us per actuation (paper robot), 255 -> 93 us (four tubes). Each loop is a few more
-    kernels to launch, so it pays where the stored values are wide (many lanes), not on one.
+    (a grid's local minima), by several reductions (repeated argmin), or by every later
+    stage of a Runge--Kutta step over many lanes is recomputed each time, transcendental
+    functions and all. `optimization_barrier` does not stop this on CPU (the barrier is
+    expanded away before fusion), but a computation of its own does: `fn` runs in the
+    taken branch of a `lax.cond` whose predicate XLA cannot fold (it is true for every bit
+    pattern of the first operand's first element; the other branch, never taken, gives
+    NaN). The branch's outputs are written once, into the conditional's own buffers.
+
+    **Under `vmap`** the branch is batched as a whole (`jax.custom_batching.custom_vmap`):
+    one conditional for all lanes, with `fn` vmapped inside it. `vmap` of a `lax.cond`
+    whose predicate is batched runs both branches and selects between them, per output:
+    the loop boundary this replaces (a one-trip `while_loop`) had that predicate, and its
+    selects and copies were a third of a Newton step over 256 lanes. Measured on the
+    paper robot's Newton step, 256 vmapped lanes on one core: 9.0 -> 5.8 us per lane
+    (the loop -> this), the same iterates to 1.1e-16.
+
+    `fn`'s closure (batched values included) is passed to the branch as operands
+    (`jax.make_jaxpr`), so `custom_vmap` sees every batched input. Not for reverse-mode
+    autodiff: the library calls it in passes that are not differentiated.
     """
     import jax
     import jax.numpy as jnp
+    from jax.extend.core import ClosedJaxpr, jaxpr_as_fun
 
-    leaves, treedef = jax.tree.flatten(x)
-    start = jnp.isnan(jnp.ravel(leaves[0])[0]).astype(jnp.int32)
+    closed, shapes = jax.make_jaxpr(fn, return_shape=True)(*args)
+    leaves = jax.tree.leaves(args)
+    out_leaves, out_tree = jax.tree.flatten(shapes)
+    operands = [*leaves, *closed.consts]
+    count = len(leaves)
 
-    def body(carry):
-        trips, _ = carry
-        return trips + 1, leaves
+    def evaluate(*ops):
+        return tuple(jaxpr_as_fun(ClosedJaxpr(closed.jaxpr, list(ops[count:])))(*ops[:count]))
 
-    empty = [jnp.full_like(leaf, jnp.nan) for leaf in leaves]
-    out = jax.lax.while_loop(lambda c: c[0] < 1, body, (start, empty))[1]
-    return jax.tree.unflatten(treedef, out)
+    sized = [i for i, v in enumerate(operands) if jnp.size(v) > 0]
+    if not sized:
+        return fn(*args)
+    first = sized[0]
+
+    def branch(ops, run, shapes):
+        head = jnp.ravel(ops[first])[0]
+        if jnp.issubdtype(head.dtype, jnp.floating):
+            bits = jax.lax.bitcast_convert_type(head, jnp.dtype(f"int{8 * head.dtype.itemsize}"))
+        else:
+            bits = head.astype(jnp.int32)
+        taken = (bits | 1) != 0  # always true; XLA cannot tell
+
+        def never():
+            return tuple(
+                jnp.full(shape, jnp.nan if jnp.issubdtype(dtype, jnp.inexact) else 0, dtype)
+                for shape, dtype in shapes
+            )
+
+        return jax.lax.cond(taken, lambda: run(*ops), never)
+
+    plain = [(v.shape, v.dtype) for v in out_leaves]
+    once = jax.custom_batching.custom_vmap(lambda *ops: branch(ops, evaluate, plain))
+
+    @once.def_vmap
+    def _rule(axis_size, in_batched, *ops):
+        axes = [0 if b else None for b in in_batched]
+        wide = [((axis_size,) + shape, dtype) for shape, dtype in plain]
+        out = branch(ops, lambda *q: jax.vmap(evaluate, in_axes=axes)(*q), wide)
+        return out, tuple(True for _ in out)
+
+    return jax.tree.unflatten(out_tree, list(once(*operands)))

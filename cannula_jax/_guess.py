@@ -175,10 +175,10 @@ def bending_terms(P, Q, phi, stored: bool = False):
     reads them is fused on its own and would otherwise compute them again."""
     n, lead = phi.shape[0], phi.ndim - 1
     P, Q = _over(P, 2 + lead), _over(Q, 2 + lead)
-    c, sn = jnp.cos(phi), jnp.sin(phi)
     if stored:
-        trig = computed_once(jnp.stack([c, sn]))
-        c, sn = trig[0], trig[1]
+        c, sn = computed_once(lambda p: (jnp.cos(p), jnp.sin(p)), phi)
+    else:
+        c, sn = jnp.cos(phi), jnp.sin(phi)
     a, b = _pair_terms(P, Q, c, sn)
     eye = _over(jnp.eye(n, dtype=phi.dtype), 2 + lead)
     A = a * (1.0 - eye)
@@ -377,10 +377,9 @@ def lumped_newton(P, Q, phi0, spring, lipschitz, d, iterations: int = 12):
     R = range(n)
 
     def newton(d, _):
-        g, H, _ = _lumped_terms(P, Q, phi0, spring, d)
         # Stored once: the elimination and the pivots read each entry many times.
-        flat = computed_once(jnp.concatenate([g, H.reshape((n * n,) + g.shape[1:])]))
-        g, H = [flat[i] for i in R], [[flat[n + i * n + k] for k in R] for i in R]
+        g, H = computed_once(lambda d: _lumped_terms(P, Q, phi0, spring, d)[:2], d)
+        g, H = [g[i] for i in R], [[H[i, k] for k in R] for i in R]
         # The step is taken only where the Hessian is positive definite, which the same
         # elimination (without pivoting) tells.
         pivot, step = smallest_pivot(H, g)
@@ -417,8 +416,9 @@ def lumped_grid(field, rotation, P, Q):
     grid = grid - (grid @ spring / jnp.sum(spring))[:, None]
     # Stored once: the neighbour tests and the picks read every point several times.
     on_grid = computed_once(
+        lambda v: v,
         grid_bending_energy(P, Q, phi0, relative)
-        + sum(0.5 * spring[i] * grid[:, i] ** 2 for i in range(n))
+        + sum(0.5 * spring[i] * grid[:, i] ** 2 for i in range(n)),
     )
     if n > 1:
         table = on_grid.reshape((per,) * (n - 1))

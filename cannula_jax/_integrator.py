@@ -297,13 +297,15 @@ class FixedSteps(AbstractIntegrator):
         points = self.points_per_section
         dtype = jnp.result_type(lower)
         keep = (lambda y: y) if saved is None else saved
+        # (`computed_once` is not for reverse-mode autodiff: only undifferentiated passes.)
+        stored = self.stored_stages and not differentiable
 
         def step(t, y, h):
             ks = []
             for stage in range(num_stages):
                 y_stage = y if stage == 0 else _axpy(y, h, ks, a_lower[stage - 1])
-                k = f(t + c[stage] * h, y_stage)
-                ks.append(computed_once(k) if self.stored_stages else k)
+                at = t + c[stage] * h
+                ks.append(computed_once(f, at, y_stage) if stored else f(at, y_stage))
             return _axpy(y, h, ks, b[:num_stages])
 
         if steps is not None:

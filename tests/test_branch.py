@@ -164,19 +164,33 @@ def test_the_block_pick_and_the_rank_order_are_a_stable_argsort():
     assert (finite <= 16).all() and (finite > 8).any()
 
 
-def test_computed_once_is_the_identity_under_jit_vmap_and_jvp():
+def test_computed_once_is_the_function_under_jit_vmap_and_jvp():
     from cannula_jax._compile import computed_once
 
     x = jnp.linspace(0.1, 2.0, 7)
-    f = lambda v: computed_once(jnp.sin(v)) * 2.0  # noqa: E731
-    assert_close("jit", jax.jit(f)(x), 2.0 * np.sin(np.asarray(x)), atol=1e-15)
-    assert_close("vmap", jax.vmap(f)(x[:, None])[:, 0], 2.0 * np.sin(np.asarray(x)), atol=1e-15)
+    sin = 2.0 * np.sin(np.asarray(x))
+    f = lambda v: computed_once(jnp.sin, v) * 2.0  # noqa: E731
+    assert_close("jit", jax.jit(f)(x), sin, atol=1e-15)
+    assert_close("vmap", jax.vmap(f)(x[:, None])[:, 0], sin, atol=1e-15)
     _, tangent = jax.jvp(f, (x,), (jnp.ones_like(x),))
     assert_close("jvp", tangent, 2.0 * np.cos(np.asarray(x)), atol=1e-15)
-    assert np.all(np.isnan(np.asarray(computed_once(jnp.array([np.nan, 1.0])))))
+    _, tangent = jax.jvp(jax.vmap(f), (x[:, None],), (jnp.ones_like(x)[:, None],))
+    assert_close("jvp of vmap", tangent[:, 0], 2.0 * np.cos(np.asarray(x)), atol=1e-15)
+    # A batched value closed over, and a batched integer one, reach the branch too.
+    scale, shift = jnp.arange(7.0), jnp.arange(7)
+    g = jax.vmap(lambda v, a, k: computed_once(lambda u: jnp.sin(u) * a + k, v))
+    want = np.sin(np.asarray(x)) * np.arange(7.0) + np.arange(7)
+    assert_close("closure", jax.jit(g)(x, scale, shift), want, atol=1e-15)
+    # Under vmap one branch serves every lane: a NaN lane stays its own (the predicate is
+    # true for every bit pattern, not a test of the values).
+    lanes = jax.vmap(f)(x.at[0].set(jnp.nan)[:, None])[:, 0]
+    assert np.isnan(lanes[0]) and np.allclose(lanes[1:], sin[1:], atol=1e-15)
+    # ... and no select between the branches (what a batched predicate would give).
+    text = jax.jit(jax.vmap(f)).lower(x[:, None]).compile().as_text()
+    assert "conditional" in text and " select(" not in text
     # A pytree goes through as a whole, leaves and structure unchanged.
     tree = {"a": x, "b": (2.0 * x[:3], jnp.float64(3.0))}
-    out = jax.jit(computed_once)(tree)
+    out = jax.jit(lambda t: computed_once(lambda u: u, t))(tree)
     assert jax.tree.structure(out) == jax.tree.structure(tree)
     for got, want in zip(jax.tree.leaves(out), jax.tree.leaves(tree)):
         assert_close("tree leaf", got, want, atol=0.0)
