@@ -215,12 +215,13 @@ class FixedSteps(AbstractIntegrator):
       default 1): with 2, each section gets exactly twice its steps, the step doubling of
       the error estimate (`Solution.error_estimate`). Ignored with `steps` or
       `per_section=False`.
-    - `stored_stages`: store each stage's derivative once where it is computed (a loop
-      boundary, `_compile.computed_once`) instead of leaving XLA:CPU to fuse its producer
-      into every stage that reads it, which recomputes it there. The values are the same.
-      It pays when each value is wide: [`solve_batch`][] turns it on for its lanes
-      (measured in `benchmarks/README.md`); on a single solve the extra kernels cost more
-      than the recomputation (default False).
+    - `stored_stages`: compute each stage's derivative in a computation of its own, which
+      stores it once (a conditional's branch, `_compile.computed_once`), instead of leaving
+      XLA:CPU to fuse its producer into every stage that reads it, which recomputes it
+      there. The values are the same. It pays when each value is wide: [`solve_batch`][]
+      turns it on for its lanes (measured in `benchmarks/README.md`); on a single solve the
+      extra kernels cost more than the recomputation (default False). Passes that autodiff
+      goes through (`differentiable`) recompute instead.
     """
 
     solver: "diffrax.AbstractERK | None" = None
