@@ -277,7 +277,8 @@ def computed_once(fn, *args):
     expanded away before fusion), but a computation of its own does: `fn` runs in the
     taken branch of a `lax.cond` whose predicate XLA cannot fold (it is true for every bit
     pattern of the first operand's first element; the other branch, never taken, gives
-    NaN). The branch's outputs are written once, into the conditional's own buffers.
+    NaN). The branch's outputs are written once, into the conditional's own buffers. With
+    `fn` the identity, a value computed outside is stored by one copy.
 
     **Under `vmap`** the branch is batched as a whole (`jax.custom_batching.custom_vmap`):
     one conditional for all lanes, with `fn` vmapped inside it. `vmap` of a `lax.cond`

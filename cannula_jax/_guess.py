@@ -414,7 +414,10 @@ def lumped_grid(field, rotation, P, Q):
     relative = relative_grid(n, per)
     grid = jnp.asarray(relative, dtype)
     grid = grid - (grid @ spring / jnp.sum(spring))[:, None]
-    # Stored once: the neighbour tests and the picks read every point several times.
+    # Stored once: the neighbour tests and the picks read every point several times. The
+    # energies are computed outside the branch, which only stores them: computed inside it
+    # under `vmap`, this stage of the start table ran 2.4 -> 3.5 us per actuation (paper
+    # robot, one core).
     on_grid = computed_once(
         lambda v: v,
         grid_bending_energy(P, Q, phi0, relative)
