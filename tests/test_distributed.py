@@ -78,7 +78,11 @@ def test_workspace_on_two_processes_equals_one_process(single_process, tmp_path)
                 process.kill()
                 process.communicate()
     for i, process in enumerate(processes):
-        assert process.returncode == 0, f"process {i} failed:\n{logs[i]}"
+        # jaxlib's coordinator can abort while its gRPC server is destroyed at exit, after
+        # the work is done (a shutdown race, seen once in three full runs on a loaded VM):
+        # not this test's subject, so it passes where the result was saved before that.
+        shutdown_race = outs[i].exists() and "DistributedRuntimeService::Shutdown" in logs[i]
+        assert process.returncode == 0 or shutdown_race, f"process {i} failed:\n{logs[i]}"
     ours = {k: np.asarray(getattr(single_process, k)) for k in single_process.__dataclass_fields__}
     for out in outs:
         theirs = np.load(out)
