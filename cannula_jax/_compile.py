@@ -239,24 +239,47 @@ def jit(fun=None, *, throughput: bool = False):
     at the top level (JAX takes compiler options only there: under a caller's `jit`, `vmap`
     or `grad` the program is the caller's, compiled with the caller's options). The options
     are decided at the first call, so importing the library neither starts JAX's backend
-    nor compiles anything."""
+    nor compiles anything.
+
+    The same partition as `eqx.filter_jit` (arrays traced, every other leaf static and
+    hashed), with a leaner dispatch at the top level: one flatten of the arguments, a dict
+    lookup on their structure, static leaves and array signatures, and then `jax.jit`'s own
+    C++ dispatch of the array leaves (one `jax.jit` per signature, so each program's
+    non-array outputs are known from its trace). `eqx.filter_jit`'s Python-side
+    partitioning and recombination took about 0.1 ms of every call of a warm `solve`
+    (measured on the paper robot: 536 us against 432 us for `jax.jit` of the same program,
+    of which the program itself took 390 us).
+    """
     import jax
 
     if fun is None:
         return functools.partial(jit, throughput=throughput)
     plain = eqx.filter_jit(fun)
-    tuned = None
+    programs: dict = {}
 
     @functools.wraps(fun)
     def wrapper(*args, **kwargs):
-        nonlocal tuned
-        if any(isinstance(v, jax.core.Tracer) for v in jax.tree.leaves((args, kwargs))):
-            return plain(*args, **kwargs)
-        if tuned is None:
-            options = compiler_options(throughput)
-            tuned = eqx.filter_jit(fun, compiler_options=options) if options else plain
+        leaves, structure = jax.tree_util.tree_flatten((args, kwargs))
+        static, dynamic = [], []
+        for i, leaf in enumerate(leaves):
+            if isinstance(leaf, jax.core.Tracer):
+                # Under a caller's transformation: the caller's program, inlined.
+                return plain(*args, **kwargs)
+            if eqx.is_array(leaf):
+                dynamic.append(leaf)
+            else:
+                static.append((i, leaf))
+        key = (structure, tuple(static))
         try:
-            return tuned(*args, **kwargs)
+            program = programs.get(key)
+        except TypeError:  # an unhashable static leaf: equinox's path says what is wrong
+            return plain(*args, **kwargs)
+        if program is None:
+            program = programs[key] = _Program(fun, structure, static, throughput)
+        if program.varies:
+            return plain(*args, **kwargs)
+        try:
+            return program(dynamic)
         except ValueError as error:
             # Under a caller's trace that passed no traced arguments (a closure): nested.
             if "compiler_options" not in str(error):
@@ -264,6 +287,58 @@ def jit(fun=None, *, throughput: bool = False):
             return plain(*args, **kwargs)
 
     return wrapper
+
+
+class _Program:
+    """The programs of a [`jit`][] function for one structure and one set of static leaves:
+    a `jax.jit` of the array leaves, which compiles one program per shape and dtype, and
+    the non-array leaves of the output, recorded at the trace. Where two traces give
+    different ones (an output that depends on a shape), `varies` sends every later call
+    through `eqx.filter_jit`."""
+
+    def __init__(self, fun, structure, static, throughput):
+        import jax
+
+        self.output = None  # (structure, [(index, static leaf)], count) from the trace
+        self.varies = False
+        count = structure.num_leaves
+        given = dict(static)
+
+        @functools.wraps(fun)
+        def flat(dynamic):
+            leaves, it = [None] * count, iter(dynamic)
+            for i in range(count):
+                leaves[i] = given[i] if i in given else next(it)
+            args, kwargs = jax.tree_util.tree_unflatten(structure, leaves)
+            out_leaves, out_structure = jax.tree_util.tree_flatten(fun(*args, **kwargs))
+            kept = [(i, v) for i, v in enumerate(out_leaves) if not eqx.is_array(v)]
+            output = (out_structure, kept, len(out_leaves))
+            if self.output is not None and not _same(self.output, output):
+                self.varies = True
+            self.output = output
+            return [v for v in out_leaves if eqx.is_array(v)]
+
+        options = compiler_options(throughput)
+        self.jitted = jax.jit(flat, compiler_options=options) if options else jax.jit(flat)
+
+    def __call__(self, dynamic):
+        import jax
+
+        arrays = self.jitted(dynamic)
+        structure, kept, count = self.output
+        if not kept:
+            return jax.tree_util.tree_unflatten(structure, arrays)
+        leaves, it, given = [None] * count, iter(arrays), dict(kept)
+        for i in range(count):
+            leaves[i] = given[i] if i in given else next(it)
+        return jax.tree_util.tree_unflatten(structure, leaves)
+
+
+def _same(a, b) -> bool:
+    try:
+        return bool(a == b)
+    except Exception:  # static outputs without a plain equality
+        return False
 
 
 def computed_once(fn, *args):

@@ -95,10 +95,11 @@ class AbstractIntegrator(eqx.Module):
         del robot
         return 1
 
-    def section_steps(self, section, substeps):
+    def section_steps(self, section, substeps, factor=None):
         """Steps across `section` (a traced real number), or `None` for
-        `points_per_section * substeps` on every section."""
-        del section, substeps
+        `points_per_section * substeps` on every section. `factor`: a traced factor on a
+        count (at most 1, so that the loops' static bounds hold), or None."""
+        del section, substeps, factor
         return None
 
 
@@ -255,7 +256,7 @@ class FixedSteps(AbstractIntegrator):
         steps = xp.clip(xp.ceil(2.5 * total_bending_angle(robot, xp)), _POINTS, _MAX_STEPS)
         return xp.ceil(steps / _POINTS).astype(xp.int32)
 
-    def section_steps(self, section, substeps):
+    def section_steps(self, section, substeps, factor=None):
         if self.steps is not None or not self.per_section:
             return None
         # The section's own bending angle: every tube present, curvature and torsion. A
@@ -264,9 +265,8 @@ class FixedSteps(AbstractIntegrator):
         length = section.upper - section.lower
         rate = jnp.max(section.present * section.rate)
         cap = self.points_per_section * jnp.asarray(substeps, length.dtype)
-        return self.refine * jnp.clip(
-            SECTION_STEPS_PER_RADIAN * length * rate, SECTION_MIN_STEPS, cap
-        )
+        refine = self.refine if factor is None else self.refine * factor
+        return refine * jnp.clip(SECTION_STEPS_PER_RADIAN * length * rate, SECTION_MIN_STEPS, cap)
 
     def integrate_section(
         self,
@@ -513,6 +513,7 @@ def integrate(
     acc0: PyTree = None,
     active=None,
     differentiable: bool = True,
+    factor=None,
 ) -> tuple[PyTree, PyTree | None, PyTree]:
     """Integrate `field(s, y, section)` across all sections (stacked along their leading
     axis) with `lax.scan`.
@@ -529,6 +530,8 @@ def integrate(
       masked). With False the loops are of dynamic length and nothing of zero length is
       evaluated (sections, or trips to a saved point that is a step end), so no derivative
       with respect to the cut points goes through; forward mode goes through the rest.
+    - `factor`: a traced factor (at most 1) on the steps of an integrator whose
+      `section_steps` gives counts (see there); None: 1.
 
     Returns `(y1, saved or None, acc)`.
     """
@@ -543,7 +546,7 @@ def integrate(
         f = lambda s, y: field(s, y, section)  # noqa: E731
 
         def run(y, acc):
-            steps = integrator.section_steps(section, substeps)
+            steps = integrator.section_steps(section, substeps, factor)
             return integrator.integrate_section(
                 f,
                 y,
@@ -631,37 +634,58 @@ def _packing(keep: Callable, y0: PyTree) -> tuple[Callable, Callable]:
 #: eagerly costs about a millisecond of JAX dispatch, more than a warm solve).
 _MEMO: dict = {}
 _MEMO_SIZE = 64
+#: The same, by the robot's identity where every leaf is a JAX array (an eqx Module cannot
+#: be changed, nor can such leaves, in place): reading the numbers back to build `_MEMO`'s
+#: key took 60 of a warm `solve`'s 90 microseconds in Python (paper robot). Each entry
+#: keeps its robot, so the id is not reused while it is here.
+_BY_ROBOT: dict = {}
 
 
 def static_substeps(integrator: AbstractIntegrator, robot) -> int | None:
     """`integrator.substeps(robot)` as a Python int when the robot's numbers are concrete
     (so the compiled loops have static lengths), else `None` (the rule is then evaluated on
     the traced robot inside the computation: the same number either way)."""
+    fast = (id(robot), integrator)
+    try:
+        same, value = _BY_ROBOT[fast]
+        if same is robot:
+            return value
+    except (KeyError, TypeError):  # TypeError: an unhashable integrator
+        pass
     leaves, structure = jtu.tree_flatten(robot)
     key = None
+    if not all(isinstance(v, jax.Array) and not isinstance(v, jax.core.Tracer) for v in leaves):
+        fast = None
     if not any(isinstance(v, jax.core.Tracer) for v in leaves):
         arrays = [np.asarray(v) for v in leaves]
         key = (integrator, structure, tuple((a.dtype.str, a.shape, a.tobytes()) for a in arrays))
+    try:
+        value = _MEMO[key]
+    except (KeyError, TypeError):  # TypeError: an unhashable integrator
+        value = _evaluate_rule(integrator, robot, key is not None)
+        if value is None:
+            return None
+    for memo, k, entry in ((_MEMO, key, value), (_BY_ROBOT, fast, (robot, value))):
+        if k is None:
+            continue
         try:
-            return _MEMO[key]
-        except (KeyError, TypeError):  # TypeError: an unhashable integrator
+            if len(memo) >= _MEMO_SIZE:
+                memo.pop(next(iter(memo)))
+            memo[k] = entry
+        except TypeError:  # an unhashable integrator
             pass
+    return value
+
+
+def _evaluate_rule(integrator, robot, concrete: bool) -> int | None:
     # Inside a user's `jit` the robot closed over is concrete, but jnp operations on it
     # would be staged out: evaluate the rule eagerly where its inputs allow.
-    if key is not None and isinstance(integrator, FixedSteps):
+    if concrete and isinstance(integrator, FixedSteps):
         value = integrator.substeps(robot, xp=np)
     else:
         with jax.ensure_compile_time_eval():
             value = integrator.substeps(robot)
     try:
-        value = value if isinstance(value, int) else int(value)
+        return value if isinstance(value, int) else int(value)
     except (TypeError, jax.errors.ConcretizationTypeError, jax.errors.TracerIntegerConversionError):
         return None
-    if key is not None:
-        try:
-            if len(_MEMO) >= _MEMO_SIZE:
-                _MEMO.pop(next(iter(_MEMO)))
-            _MEMO[key] = value
-        except TypeError:
-            pass
-    return value

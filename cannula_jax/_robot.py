@@ -6,6 +6,7 @@ $s \in [\beta_i, \beta_i + L_i]$; the part behind $s = 0$ is held straight and o
 twists. Its own arc length is $\sigma = s - \beta_i$.
 """
 
+import math
 import warnings
 from collections.abc import Sequence
 
@@ -90,9 +91,31 @@ class Robot(eqx.Module):
 def concrete_lengths(robot: Robot) -> np.ndarray | None:
     """The tube lengths as NumPy if they are concrete, else None. A function, not a method:
     on the per-call path of `solve`, an eqx Module's bound method costs tens of
-    microseconds to build, and an eager `jnp.stack` more than that."""
-    lengths = [_concrete(t.length) for t in robot.tubes]
-    return None if any(v is None for v in lengths) else np.array(lengths, dtype=float)
+    microseconds to build, and an eager `jnp.stack` more than that. Kept per robot object
+    where the lengths are JAX arrays (which, like the Module, cannot change in place):
+    reading them back is a transfer per tube on every call."""
+    try:
+        same, lengths = _LENGTHS[id(robot)]
+        if same is robot:
+            return lengths
+    except KeyError:
+        pass
+    values = [t.length for t in robot.tubes]
+    lengths = [_concrete(v) for v in values]
+    if any(v is None for v in lengths):
+        return None
+    lengths = np.array(lengths, dtype=float)
+    lengths.flags.writeable = False
+    if all(isinstance(v, jax.Array) for v in values):
+        if len(_LENGTHS) >= 64:
+            _LENGTHS.pop(next(iter(_LENGTHS)))
+        _LENGTHS[id(robot)] = (robot, lengths)
+    return lengths
+
+
+#: `concrete_lengths` of the robots seen lately, by id (each entry keeps its robot, so the
+#: id is not reused while it is here).
+_LENGTHS: dict = {}
 
 
 #: Tube tips (and other cuts) closer than this fraction of the longest tube are flush: the
@@ -178,7 +201,22 @@ def actuation_violations(robot: Robot, rotation, translation) -> list[str]:
     alpha = np.asarray(rotation, dtype=float)
     beta = np.asarray(translation, dtype=float)
     lengths = concrete_lengths(robot)
+    if lengths is None:
+        raise TypeError("actuation_violations: the robot's tube lengths must be concrete.")
     tol = FLUSH_TOLERANCE * float(np.max(lengths))
+    if alpha.shape == beta.shape == (n,):
+        # The common case first, in plain floats (a few NumPy calls on 3-vectors cost more
+        # than the checks): every constraint below, met.
+        a, b, ell = alpha.tolist(), beta.tolist(), lengths.tolist()
+        tip = [bi + li for bi, li in zip(b, ell)]
+        finite = all(math.isfinite(v) for v in a + b)
+        if (
+            finite
+            and b[-1] <= tol
+            and tip[-1] >= -tol
+            and all(b[i] <= b[i + 1] + tol and tip[i] >= tip[i + 1] - tol for i in range(n - 1))
+        ):
+            return []
     messages = []
     for name, value in (("rotation", alpha), ("translation", beta)):
         if value.shape != (n,):

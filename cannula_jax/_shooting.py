@@ -314,6 +314,7 @@ def shoot(
     stack_last: bool = False,
     active=None,
     differentiable: bool = True,
+    factor=None,
 ) -> Shot:
     r"""Integrate the backbone from the unknowns `x`.
 
@@ -327,6 +328,9 @@ def shoot(
     focal determinant, `Shot.jacobian` is [`completed_jacobian`][]'s $\hat J$,
     `Shot.tangents` holds the $n - 1$ tangents, and the boundary form is that of those
     directions (a negative eigenvalue there gives a negative direction of the whole form).
+
+    `factor`: a traced factor on the steps per section (see `integrate`); passes without
+    tangents only.
     """
     loaded = field.loaded
     kinematic_tangents = kinematic_tangents and kinematics
@@ -348,8 +352,11 @@ def shoot(
             save=save,
             active=active,
             differentiable=differentiable,
+            factor=factor,
         )
         return Shot(end=y1, saved=ys)
+    if factor is not None:
+        raise NotImplementedError("shoot: `factor` is for passes without tangents.")
 
     part = lambda y: _shooting_part(y, kinematic_tangents)  # noqa: E731
     y0, start_linear = jax.linearize(start, x)

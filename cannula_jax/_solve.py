@@ -383,22 +383,32 @@ def outcome(field, x, end, found, actuation_ok, parameters_ok, rtol, atol) -> di
 def _error_estimate(field, rotation, x, secs, integrator, substeps, tip, jacobian):
     r"""The tip's discretisation error, by step doubling at the root: the tip with twice the
     steps at the root of the finer discretisation, against the tip with the default steps.
-    The finer root is one Newton step away, $x_2 = x - J^{-1}c_2(x)$, with the default
-    discretisation's Jacobian $J$ (it differs from the finer one's by the discretisation
-    error, so $x_2$ is the finer root to second order in that error): two finer passes
-    without tangents, in one loop. For an order-$q$ method the error of the coarse tip is
-    $|p - p_2|\,2^q/(2^q - 1)$; $q = 4$ (the embedded order) keeps the estimate on the
-    safe side. NaN for integrators other than [`FixedSteps`][]."""
+    The finer root is one Newton step away, $x_2 = x - d$ with $d = J^{-1}c_2(x)$ and $J$
+    the default discretisation's Jacobian (it differs from the finer one's by the
+    discretisation error, so $x_2$ is the finer root to second order in that error). For
+    an order-$q$ method the error of the coarse tip is $|p - p_2(x_2)|\,2^q/(2^q - 1)$;
+    $q = 4$ (the embedded order) keeps the estimate on the safe side. NaN for integrators
+    other than [`FixedSteps`][].
+
+    Under the per-section rule the finer tip is taken to first order in $d$ (tiny: the
+    discretisation's shift of the root), with the default discretisation's derivative:
+    $p_2(x_2) = p_2(x) + p(x - d) - p(x)$, the error of that $O(|d|^2)$ and
+    $O(|d|\,|p_2' - p'|)$. So the second pass runs the default steps, not twice them: one
+    loop of a pass at twice the steps and one at the default steps (a traced factor on the
+    counts, one compiled integration), three quarters of the steps of two finer passes,
+    which had been 30 % of the paper robot's warm `solve` (1 340 of its 4 440 kernels)."""
     if not isinstance(integrator, FixedSteps):
         return jnp.full((), jnp.nan, x.dtype)
     field, rotation, x, secs, tip, jacobian = jax.lax.stop_gradient(
         (field, rotation, x, secs, tip, jacobian)
     )
-    if integrator.per_section and integrator.steps is None:
+    per_section = integrator.per_section and integrator.steps is None
+    if per_section:
         # Exactly twice the steps on every section: each section's error falls by 2^q. (A
         # uniform finer pass, twice the largest count on every section, took 2.7x the
         # steps on the four-tube robot, whose default solve took 1.58 ms with it and 1.44
-        # ms with this, in turn in one process.)
+        # ms with this, in turn in one process.) Pass 1 has the factor 1/2: the default
+        # steps, to the last bit (2 * 0.5 is 1).
         fine = dataclasses.replace(integrator, refine=2 * integrator.refine)
         fine_substeps = substeps
     elif isinstance(substeps, int):
@@ -411,20 +421,32 @@ def _error_estimate(field, rotation, x, secs, integrator, substeps, tip, jacobia
         fine_substeps = 2 * substeps
 
     def fine_pass(i, carry):
-        # Pass 0 at x gives the Newton step to the finer root; pass 1 there gives its tip.
+        # Pass 0 at x gives the Newton step to the finer root; pass 1 there gives its tip,
+        # with the default steps under the per-section rule (see above), else the finer.
         # One loop of two passes, not two passes: the compiled program has one copy of
-        # the finer integration (pass 0 integrates the kinematics it does not need).
-        at, _ = carry
+        # the integration (pass 0 integrates the kinematics it does not need).
+        at, _, first = carry
+        factor = jnp.where(i == 0, 1.0, 0.5).astype(x.dtype) if per_section else None
         end = shoot(
-            field, rotation, at, secs, fine, fine_substeps, kinematics=True, differentiable=False
+            field,
+            rotation,
+            at,
+            secs,
+            fine,
+            fine_substeps,
+            kinematics=True,
+            differentiable=False,
+            factor=factor,
         ).end
         # By unrolled elimination, not LAPACK: a custom call (or a `dot`) in the loop would
         # keep XLA:CPU from compiling the loop as one kernel, and inverting outside it
         # costs a solve three LAPACK kernels (about 15 us of 0.35 ms on one core).
         step = newton_delta(jacobian, conditions(field, end))
-        return jnp.where(i == 0, x - step, at), end.position
+        first = jnp.where(i == 0, end.position, first)
+        return jnp.where(i == 0, x - step, at), end.position, first
 
-    _, tip_fine = jax.lax.fori_loop(0, 2, fine_pass, (x, tip))
+    _, second, first = jax.lax.fori_loop(0, 2, fine_pass, (x, tip, tip))
+    tip_fine = first + (second - tip) if per_section else second
     return jnp.max(jnp.abs(tip - tip_fine)) * 16.0 / 15.0
 
 
@@ -576,7 +598,14 @@ def solve(
                 "actuation), a larger `max_steps`, or throw=False to inspect the result."
             )
     stable = _concrete(solution.stable)
-    if stable is not None and np.ndim(stable) == 0 and bool(solution.converged) and not stable:
+    # `converged` is read only where the answer is unstable: `bool` of a JAX array costs
+    # about 25 us, a read back as NumPy about 10 us (of a warm solve's 0.4 ms).
+    if (
+        stable is not None
+        and np.ndim(stable) == 0
+        and not stable
+        and bool(_concrete(solution.converged))
+    ):
         warnings.warn(
             "solve: the equilibrium returned is unstable (stability_margin "
             f"{float(solution.stability_margin):.3g} <= 0): a real robot would snap away from "
