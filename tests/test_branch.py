@@ -217,3 +217,55 @@ def test_grid_energies_from_tables_equal_the_energy_point_by_point():
         expected = -0.5 * np.sum(off * (P * np.cos(diff) - Q * np.sin(diff)), axis=(1, 2))
         actual = grid_bending_energy(jnp.asarray(P), jnp.asarray(Q), jnp.asarray(phi0), relative)
         assert_close(f"grid energy, {n} tubes", actual, expected, atol=1e-12)
+
+
+def test_library_jit_partitions_like_filter_jit_and_traces_once_per_signature():
+    # The library's top-level dispatch (`_compile.jit`): arrays traced, every other leaf
+    # static, non-array outputs returned as they are, one trace per signature.
+    from cannula_jax._compile import jit
+
+    traces = []
+
+    def f(x, scale, *, name, extra=None):
+        traces.append(name)
+        return {"y": x * scale, "name": name, "none": extra, "n": x.shape[0]}
+
+    g = jit(f)
+    x = jnp.arange(3.0)
+    out = g(x, 2.0, name="a")
+    assert out["name"] == "a" and out["none"] is None and out["n"] == 3
+    np.testing.assert_array_equal(out["y"], 2.0 * np.arange(3.0))
+    np.testing.assert_array_equal(g(x + 1.0, 2.0, name="a")["y"], 2.0 * (np.arange(3.0) + 1.0))
+    assert traces == ["a"]  # the same structure, static leaves and shapes: no new trace
+    np.testing.assert_array_equal(g(x, 3.0, name="a")["y"], 3.0 * np.arange(3.0))
+    assert len(traces) == 2  # a new static leaf is a new program
+    # A new shape whose static output differs: from then on that function goes through
+    # equinox's own partition, each call with its own output.
+    assert g(jnp.arange(5.0), 2.0, name="a")["n"] == 5
+    assert g(x, 2.0, name="a")["n"] == 3
+    # Under a caller's transformation it is the caller's program.
+    inner = jax.jit(lambda v: g(v, 2.0, name="b")["y"])(x)
+    np.testing.assert_array_equal(inner, 2.0 * np.arange(3.0))
+    batched = jax.vmap(lambda v: g(v, 2.0, name="c")["y"])(jnp.ones((2, 3)))
+    np.testing.assert_array_equal(batched, 2.0 * np.ones((2, 3)))
+
+
+def test_step_rule_and_lengths_kept_per_robot_object_follow_each_robot():
+    # The per-call path keeps the step rule and the tube lengths per robot object; a robot
+    # changed by `eqx.tree_at` is a new object and gets its own. The rule's closed form:
+    # m = ceil(clip(ceil(2.5 Theta), 6, 66) / 6) with Theta the total bending angle.
+    import equinox as eqx
+
+    from cannula_jax._integrator import static_substeps
+    from cannula_jax._robot import concrete_lengths
+
+    mild = cj.Robot([tube(length=0.25, precurvature=cj.Arc(5.0))])  # Theta = 1.25 rad
+    assert static_substeps(cj.FixedSteps(), mild) == 1
+    assert static_substeps(cj.FixedSteps(), mild) == 1
+    strong = eqx.tree_at(lambda r: r.tubes[0].precurvature.curvatures, mild, jnp.array([40.0]))
+    assert static_substeps(cj.FixedSteps(), strong) == 5  # Theta = 10 rad: ceil(25 / 6)
+    assert static_substeps(cj.FixedSteps(), mild) == 1
+    longer = eqx.tree_at(lambda r: r.tubes[0].length, mild, jnp.asarray(0.3))
+    assert concrete_lengths(mild).tolist() == [0.25]
+    assert concrete_lengths(longer).tolist() == [0.3]
+    assert concrete_lengths(mild).tolist() == [0.25]
