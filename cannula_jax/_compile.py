@@ -301,6 +301,7 @@ class _Program:
 
         self.output = None  # (structure, [(index, static leaf)], count) from the trace
         self.varies = False
+        self.throughput = throughput
         count = structure.num_leaves
         given = dict(static)
 
@@ -325,6 +326,18 @@ class _Program:
         import jax
 
         arrays = self.jitted(dynamic)
+        # Waited for, as `eqx.filter_jit` does: a caller that goes on dispatching (the
+        # chunks of `solve_batch`) would otherwise have several multi-device programs in
+        # flight on XLA:CPU's small thread pool, whose collectives then wait for each other
+        # (seen: an all-gather's 40 s rendezvous timeout aborting the process, 1e5 actuations
+        # of the four-tube robot on two devices), and a progress bar would run ahead of the
+        # work. On one device the outputs of an execution are ready together, so one is
+        # enough (a dozen microseconds less per `solve` than all of them); the batched
+        # programs (`throughput`), which run over several devices, wait for every output.
+        if self.throughput:
+            jax.block_until_ready(arrays)
+        elif arrays:
+            jax.block_until_ready(arrays[0])
         structure, kept, count = self.output
         if not kept:
             return jax.tree_util.tree_unflatten(structure, arrays)
