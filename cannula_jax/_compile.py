@@ -242,13 +242,13 @@ def jit(fun=None, *, throughput: bool = False):
     nor compiles anything.
 
     The same partition as `eqx.filter_jit` (arrays traced, every other leaf static and
-    hashed), with a leaner dispatch at the top level: one flatten of the arguments, a dict
-    lookup on their structure, static leaves and array signatures, and then `jax.jit`'s own
-    C++ dispatch of the array leaves (one `jax.jit` per signature, so each program's
-    non-array outputs are known from its trace). `eqx.filter_jit`'s Python-side
-    partitioning and recombination took about 0.1 ms of every call of a warm `solve`
-    (measured on the paper robot: 536 us against 432 us for `jax.jit` of the same program,
-    of which the program itself took 390 us).
+    hashed), and like it the call returns once the program has run, with a leaner dispatch
+    at the top level: one flatten of the arguments, a dict lookup on their structure and
+    static leaves, and then `jax.jit`'s own C++ dispatch of the array leaves (one `jax.jit`
+    per structure and static leaves, whose non-array outputs are recorded at its trace; see
+    `_Program`). `eqx.filter_jit`'s Python-side partitioning and recombination took about
+    0.1 ms of every call of a warm `solve` (measured on the paper robot: 536 us against 432
+    us for `jax.jit` of the same program, of which the program itself took 390 us).
     """
     import jax
 

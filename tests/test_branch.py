@@ -234,6 +234,7 @@ def test_library_jit_partitions_like_filter_jit_and_traces_once_per_signature():
     x = jnp.arange(3.0)
     out = g(x, 2.0, name="a")
     assert out["name"] == "a" and out["none"] is None and out["n"] == 3
+    assert out["y"].is_ready()  # it returns once the program has run, as filter_jit does
     np.testing.assert_array_equal(out["y"], 2.0 * np.arange(3.0))
     np.testing.assert_array_equal(g(x + 1.0, 2.0, name="a")["y"], 2.0 * (np.arange(3.0) + 1.0))
     assert traces == ["a"]  # the same structure, static leaves and shapes: no new trace
