@@ -634,10 +634,8 @@ def _packing(keep: Callable, y0: PyTree) -> tuple[Callable, Callable]:
 #: eagerly costs about a millisecond of JAX dispatch, more than a warm solve).
 _MEMO: dict = {}
 _MEMO_SIZE = 64
-#: The same, by the robot's identity where every leaf is a JAX array (an eqx Module cannot
-#: be changed, nor can such leaves, in place): reading the numbers back to build `_MEMO`'s
-#: key took 60 of a warm `solve`'s 90 microseconds in Python (paper robot). Each entry
-#: keeps its robot, so the id is not reused while it is here.
+#: The same per robot object (`_robot.per_robot`): reading the numbers back to build
+#: `_MEMO`'s key took 60 of a warm `solve`'s 90 microseconds in Python (paper robot).
 _BY_ROBOT: dict = {}
 
 
@@ -645,33 +643,27 @@ def static_substeps(integrator: AbstractIntegrator, robot) -> int | None:
     """`integrator.substeps(robot)` as a Python int when the robot's numbers are concrete
     (so the compiled loops have static lengths), else `None` (the rule is then evaluated on
     the traced robot inside the computation: the same number either way)."""
-    fast = (id(robot), integrator)
-    try:
-        same, value = _BY_ROBOT[fast]
-        if same is robot:
-            return value
-    except (KeyError, TypeError):  # TypeError: an unhashable integrator
-        pass
+    from ._robot import per_robot
+
+    return per_robot(_BY_ROBOT, robot, integrator, lambda: _by_numbers(integrator, robot))
+
+
+def _by_numbers(integrator, robot) -> int | None:
     leaves, structure = jtu.tree_flatten(robot)
     key = None
-    if not all(isinstance(v, jax.Array) and not isinstance(v, jax.core.Tracer) for v in leaves):
-        fast = None
     if not any(isinstance(v, jax.core.Tracer) for v in leaves):
         arrays = [np.asarray(v) for v in leaves]
         key = (integrator, structure, tuple((a.dtype.str, a.shape, a.tobytes()) for a in arrays))
-    try:
-        value = _MEMO[key]
-    except (KeyError, TypeError):  # TypeError: an unhashable integrator
-        value = _evaluate_rule(integrator, robot, key is not None)
-        if value is None:
-            return None
-    for memo, k, entry in ((_MEMO, key, value), (_BY_ROBOT, fast, (robot, value))):
-        if k is None:
-            continue
         try:
-            if len(memo) >= _MEMO_SIZE:
-                memo.pop(next(iter(memo)))
-            memo[k] = entry
+            return _MEMO[key]
+        except (KeyError, TypeError):  # TypeError: an unhashable integrator
+            pass
+    value = _evaluate_rule(integrator, robot, key is not None)
+    if key is not None and value is not None:
+        try:
+            if len(_MEMO) >= _MEMO_SIZE:
+                _MEMO.pop(next(iter(_MEMO)))
+            _MEMO[key] = value
         except TypeError:  # an unhashable integrator
             pass
     return value

@@ -92,30 +92,50 @@ def concrete_lengths(robot: Robot) -> np.ndarray | None:
     """The tube lengths as NumPy if they are concrete, else None. A function, not a method:
     on the per-call path of `solve`, an eqx Module's bound method costs tens of
     microseconds to build, and an eager `jnp.stack` more than that. Kept per robot object
-    where the lengths are JAX arrays (which, like the Module, cannot change in place):
-    reading them back is a transfer per tube on every call."""
-    try:
-        same, lengths = _LENGTHS[id(robot)]
-        if same is robot:
-            return lengths
-    except KeyError:
-        pass
-    values = [t.length for t in robot.tubes]
-    lengths = [_concrete(v) for v in values]
+    ([`per_robot`][]): reading them back is a transfer per tube on every call."""
+    return per_robot(_LENGTHS, robot, None, lambda: _read_lengths(robot))
+
+
+def _read_lengths(robot: Robot) -> np.ndarray | None:
+    lengths = [_concrete(t.length) for t in robot.tubes]
     if any(v is None for v in lengths):
         return None
     lengths = np.array(lengths, dtype=float)
     lengths.flags.writeable = False
-    if all(isinstance(v, jax.Array) for v in values):
-        if len(_LENGTHS) >= 64:
-            _LENGTHS.pop(next(iter(_LENGTHS)))
-        _LENGTHS[id(robot)] = (robot, lengths)
     return lengths
 
 
-#: `concrete_lengths` of the robots seen lately, by id (each entry keeps its robot, so the
-#: id is not reused while it is here).
+#: `concrete_lengths` of the robots seen lately.
 _LENGTHS: dict = {}
+#: How many robots each [`per_robot`][] memo keeps (the oldest goes first).
+PER_ROBOT_SIZE = 64
+
+
+def per_robot(memo: dict, robot, extra, compute):
+    """`compute()`, kept in `memo` per robot object (and the hashable `extra`) where every
+    leaf of the robot is a concrete JAX array: an eqx Module cannot be changed, nor can such
+    leaves, in place, so the same object has the same numbers. Each entry keeps its robot,
+    so its id is not reused while it is there. None is not kept. On the per-call path of
+    `solve` this replaces reading the robot's numbers back (a transfer per leaf)."""
+    key = (id(robot), extra)
+    try:
+        same, value = memo[key]
+        if same is robot:
+            return value
+    except (KeyError, TypeError):  # TypeError: an unhashable `extra`
+        pass
+    value = compute()
+    leaves = jax.tree_util.tree_leaves(robot)
+    if value is not None and all(
+        isinstance(v, jax.Array) and not isinstance(v, jax.core.Tracer) for v in leaves
+    ):
+        try:
+            if len(memo) >= PER_ROBOT_SIZE:
+                memo.pop(next(iter(memo)))
+            memo[key] = (robot, value)
+        except TypeError:
+            pass
+    return value
 
 
 #: Tube tips (and other cuts) closer than this fraction of the longest tube are flush: the

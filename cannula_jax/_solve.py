@@ -424,7 +424,8 @@ def _error_estimate(field, rotation, x, secs, integrator, substeps, tip, jacobia
         # Pass 0 at x gives the Newton step to the finer root; pass 1 there gives its tip,
         # with the default steps under the per-section rule (see above), else the finer.
         # One loop of two passes, not two passes: the compiled program has one copy of
-        # the integration (pass 0 integrates the kinematics it does not need).
+        # the integration (both integrate the kinematics: under the per-section rule both
+        # tips are read, otherwise pass 0's is not).
         at, _, first = carry
         factor = jnp.where(i == 0, 1.0, 0.5).astype(x.dtype) if per_section else None
         end = shoot(
