@@ -425,3 +425,144 @@ def computed_once(fn, *args):
         return out, tuple(True for _ in out)
 
     return jax.tree.unflatten(out_tree, list(once(*operands)))
+
+
+#: The jaxlib releases on which [`one_kernel`][] is known to compile (tested here): on
+#: others it leaves the computation as it is.
+_ONE_KERNEL_JAXLIBS = ("0.10.",)
+#: The environment variable that turns [`one_kernel`][] off (`0`).
+ONE_KERNEL_VARIABLE = "CANNULA_ONE_KERNEL"
+
+
+@functools.cache
+def _one_kernel_possible() -> bool:
+    """Whether [`one_kernel`][] tags its calls: the CPU backend of a jaxlib of
+    `_ONE_KERNEL_JAXLIBS`, unless `CANNULA_ONE_KERNEL=0` (decided once per process)."""
+    import os
+
+    import jax
+    import jaxlib
+
+    if os.environ.get(ONE_KERNEL_VARIABLE, "1").strip() in ("0", "false", "False", "no"):
+        return False
+    version = getattr(jaxlib, "__version__", "")
+    return version.startswith(_ONE_KERNEL_JAXLIBS) and jax.default_backend() == "cpu"
+
+
+#: Primitives that XLA:CPU's kernel emitter cannot put inside one kernel: calls into the
+#: runtime or a library (callbacks, FFI, LAPACK's factorisations) and sorts. A computation
+#: with one stays as it is (e.g. diffrax's adaptive solves, which check their steps by
+#: callbacks: "Symbols not found: __xla_cpu_runtime_HandleFfiCall").
+_NOT_IN_ONE_KERNEL = frozenset(
+    "lu lu_pivots_to_permutation cholesky cholesky_update eig eigh eigh_jacobi qr geqrf "
+    "geqp3 householder_product orgqr svd schur hessenberg tridiagonal tridiagonal_solve "
+    "triangular_solve top_k".split()
+)
+_NOT_IN_ONE_KERNEL_PARTS = ("callback", "ffi", "custom_call", "sort")
+
+
+def _emittable(jaxpr) -> bool:
+    """Whether no equation of `jaxpr` (or of a jaxpr in its parameters) is one of the
+    primitives above."""
+    from jax.extend.core import ClosedJaxpr, Jaxpr
+
+    def inner(value):
+        if isinstance(value, ClosedJaxpr):
+            yield value.jaxpr
+        elif isinstance(value, Jaxpr):
+            yield value
+        elif isinstance(value, (tuple, list)):
+            for item in value:
+                yield from inner(item)
+
+    for eqn in jaxpr.eqns:
+        name = eqn.primitive.name
+        if name in _NOT_IN_ONE_KERNEL or any(part in name for part in _NOT_IN_ONE_KERNEL_PARTS):
+            return False
+        for value in eqn.params.values():
+            if not all(_emittable(sub) for sub in inner(value)):
+                return False
+    return True
+
+
+def one_kernel(fn, *args):
+    r"""`fn(*args)` (a pytree of arrays), compiled by XLA:CPU as **one kernel**.
+
+    XLA:CPU runs a loop body kernel by kernel ("thunks"): a Runge--Kutta step of a single
+    solve is about fifty kernels over per-tube scalars, each costing about 0.1 us to
+    launch, more than its arithmetic. XLA's own fix, a loop emitted as one kernel (a call
+    marked `xla_cpu_small_call`), is applied only to loops that move under a kilobyte per
+    iteration unless a process-wide flag raises that ([`enable_loop_kernels`][]). Here the
+    call is made and marked per computation: `fn` becomes a nested `jit` whose call
+    carries the frontend attributes `xla_cpu_small_call="true"` and `inlineable="false"`.
+
+    **One operand, one result.** The call takes every input (`args` and `fn`'s closure)
+    packed into one vector of the default float dtype and returns its outputs packed the
+    same way (integers and booleans round-trip exactly). XLA:CPU's emitter of such calls
+    (jaxlib 0.10) aborts the process (`Check failed: ... All or none of the slices should
+    have an explicit index`) on a call whose operands include one buffer twice, or
+    overlapping parts of one, as a nested `jit` of the loop's many inputs did; one packed
+    operand cannot.
+
+    **Where.** Only unbatched: under `vmap` (`jax.custom_batching.custom_vmap`) `fn` is
+    vmapped as it is, since over many lanes the kernel-per-fusion program is faster (one
+    kernel ran [`solve_batch`][]'s paper-robot batch at 30 383 /s instead of 46 165 /s) and
+    batched reductions are fusions this emitter lacks. Not for reverse-mode autodiff (as
+    [`computed_once`][]): the library calls it in passes that are not differentiated. Only on
+    the CPU backend of the jaxlibs in `_ONE_KERNEL_JAXLIBS` (others have their own loop
+    emitters or none), and not where the environment variable `CANNULA_ONE_KERNEL` is `0`;
+    elsewhere it is `fn(*args)`.
+    """
+    if not _one_kernel_possible():
+        return fn(*args)
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from jax.experimental.xla_metadata import set_xla_metadata
+    from jax.extend.core import ClosedJaxpr, jaxpr_as_fun
+
+    closed, shapes = jax.make_jaxpr(fn, return_shape=True)(*args)
+    if not _emittable(closed.jaxpr):
+        return fn(*args)
+    leaves = jax.tree.leaves(args)
+    out_leaves, out_tree = jax.tree.flatten(shapes)
+    operands = [jnp.asarray(v) for v in (*leaves, *closed.consts)]
+    count = len(leaves)
+
+    def evaluate(*ops):
+        return tuple(jaxpr_as_fun(ClosedJaxpr(closed.jaxpr, list(ops[count:])))(*ops[:count]))
+
+    dtype = jnp.result_type(float)
+    kinds = [(v.shape, v.dtype) for v in operands]
+    results = [(v.shape, v.dtype) for v in out_leaves]
+
+    def pack(values):
+        parts = [jnp.ravel(v).astype(dtype) for v in values]
+        return jnp.concatenate(parts) if parts else jnp.zeros((0,), dtype)
+
+    def unpack(flat, kinds):
+        parts, at = [], 0
+        for shape, kind in kinds:
+            size = int(np.prod(shape, dtype=int))
+            parts.append(flat[at : at + size].reshape(shape).astype(kind))
+            at += size
+        return parts
+
+    @jax.jit
+    def called(flat):
+        return pack(evaluate(*unpack(flat, kinds)))
+
+    def tagged(*ops):
+        out = set_xla_metadata(called(pack(ops)), xla_cpu_small_call="true", inlineable="false")
+        return tuple(unpack(out, results))
+
+    once = jax.custom_batching.custom_vmap(tagged)
+
+    @once.def_vmap
+    def _rule(axis_size, in_batched, *ops):
+        del axis_size
+        axes = [0 if b else None for b in in_batched]
+        out = jax.vmap(evaluate, in_axes=axes)(*ops)
+        return out, tuple(True for _ in out)
+
+    return jax.tree.unflatten(out_tree, list(once(*operands)))

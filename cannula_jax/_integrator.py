@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
 
-from ._compile import computed_once
+from ._compile import computed_once, one_kernel
 from ._custom_types import PyTree
 
 if TYPE_CHECKING:
@@ -598,7 +598,16 @@ def integrate(
         y1, ys, acc = jax.lax.cond(on, run, skip, y, acc)
         return (y1, acc), (pack(ys) if save else None)
 
-    (y1, acc), ys = jax.lax.scan(body, (y0, acc0), (sections, active))
+    def sweep(carry, items):
+        return jax.lax.scan(body, carry, items)
+
+    if differentiable:
+        (y1, acc), ys = sweep((y0, acc0), (sections, active))
+    else:
+        # Undifferentiated passes (the search's Newton passes, the closing pass, the error
+        # estimate): the whole sweep over the sections as one kernel (see
+        # `_compile.one_kernel`; under `vmap` it is the sweep itself).
+        (y1, acc), ys = one_kernel(sweep, (y0, acc0), (sections, active))
     if save:
         ys = unpack(ys.reshape(-1, ys.shape[-1]))
     return y1, ys, acc
