@@ -450,15 +450,19 @@ def _one_kernel_possible() -> bool:
 
 
 #: Primitives that XLA:CPU's kernel emitter cannot put inside one kernel: calls into the
-#: runtime or a library (callbacks, FFI, LAPACK's factorisations) and sorts. A computation
+#: runtime or a library (callbacks, FFI, LAPACK's factorisations, matrix products, which
+#: XLA hands to a library, as fusions this emitter lacks) and sorts. A computation
 #: with one stays as it is (e.g. diffrax's adaptive solves, which check their steps by
 #: callbacks: "Symbols not found: __xla_cpu_runtime_HandleFfiCall").
 _NOT_IN_ONE_KERNEL = frozenset(
     "lu lu_pivots_to_permutation cholesky cholesky_update eig eigh eigh_jacobi qr geqrf "
     "geqp3 householder_product orgqr svd schur hessenberg tridiagonal tridiagonal_solve "
-    "triangular_solve top_k".split()
+    "triangular_solve top_k dot_general".split()
 )
-_NOT_IN_ONE_KERNEL_PARTS = ("callback", "ffi", "custom_call", "sort")
+_NOT_IN_ONE_KERNEL_PARTS = ("callback", "ffi", "custom_call", "sort", "scatter")
+#: How many `one_kernel` traces are open: one inside another is traced as it is (its
+#: computation is part of the outer kernel already).
+_OPEN = [0]
 
 
 def _emittable(jaxpr) -> bool:
@@ -513,7 +517,7 @@ def one_kernel(fn, *args):
     emitters or none), and not where the environment variable `CANNULA_ONE_KERNEL` is `0`;
     elsewhere it is `fn(*args)`.
     """
-    if not _one_kernel_possible():
+    if _OPEN[0] or not _one_kernel_possible():
         return fn(*args)
     import jax
     import jax.numpy as jnp
@@ -521,7 +525,11 @@ def one_kernel(fn, *args):
     from jax.experimental.xla_metadata import set_xla_metadata
     from jax.extend.core import ClosedJaxpr, jaxpr_as_fun
 
-    closed, shapes = jax.make_jaxpr(fn, return_shape=True)(*args)
+    _OPEN[0] += 1
+    try:
+        closed, shapes = jax.make_jaxpr(fn, return_shape=True)(*args)
+    finally:
+        _OPEN[0] -= 1
     if not _emittable(closed.jaxpr):
         return fn(*args)
     leaves = jax.tree.leaves(args)

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._compile import jit
+from ._compile import jit, one_kernel
 from ._custom_types import Array, ArrayLike, Float
 from ._integrator import AbstractIntegrator, FixedSteps
 from ._loads import Loads, make_loads
@@ -40,31 +40,57 @@ from ._robot import Robot
 from ._shooting import conditions, shoot, stacked_sections
 from ._solution import RESULTS, ConvergenceError, Solution
 from ._solve import check_actuation, check_guess, solve, unknowns_from_guess
-from ._vector_field import Field, rotation_z
+from ._vector_field import Field
 
 
 def _vee_of_skew_part(W: Float[Array, "3 3 k"]) -> Float[Array, "3 k"]:
     return 0.5 * jnp.stack([W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]])
 
 
-def _tip_pose_and_conditions(robot, rotation, translation, loads, integrator, x):
-    """Tip position, rotation and the tip conditions for unknowns `x`, one integration."""
+def _problem(robot, rotation, translation, loads):
+    """The field, actuator rotations and sections of one actuation (sorting the cut points:
+    computed outside the one kernel of the pass, see `implicit_pose_derivatives`)."""
     field = Field(robot, translation, loads)
-    secs = stacked_sections(robot, translation, loads)
-    substeps = jax.lax.stop_gradient(integrator.substeps(robot))
+    return field, rotation, stacked_sections(robot, translation, loads)
+
+
+def _tip_pose_and_conditions(problem, integrator, x):
+    """Tip position, rotation and the tip conditions for unknowns `x`, one integration."""
+    field, rotation, secs = problem
+    substeps = jax.lax.stop_gradient(integrator.substeps(field.robot))
     end = shoot(field, rotation, x, secs, integrator, substeps, kinematics=True).end
-    return end.position, end.frame @ rotation_z(end.twist[0]), conditions(field, end)
+    # F R_z(psi_1) column by column: a matrix product could not be part of the pass's one
+    # kernel (`_compile.one_kernel`).
+    F, c, s = end.frame, jnp.cos(end.twist[0]), jnp.sin(end.twist[0])
+    R = jnp.stack([c * F[:, 0] + s * F[:, 1], c * F[:, 1] - s * F[:, 0], F[:, 2]], axis=1)
+    return end.position, R, conditions(field, end)
 
 
 def implicit_pose_derivatives(integrator, build, q, x):
     """The derivatives $dp/dq$ `(3, m)` and $dR/dq$ `(3, 3, m)` of the tip pose at the root
     `x` of the tip conditions, where `build(q)` gives `(robot, rotation, translation,
     loads)`: one integration from $(q, x)$ pushed forward in all $m + \\dim x$ directions,
-    then the chain rule with $dx/dq = -c_x^{-1} c_q$ (see the module docstring)."""
+    then the chain rule with $dx/dq = -c_x^{-1} c_q$ (see the module docstring).
+
+    The problem (field and sections) and its derivatives come first; the pass with its
+    tangents is then one kernel (`_compile.one_kernel`; the sections' sort could not be
+    part of it)."""
     m = q.shape[0]
     z = jnp.concatenate([q, x])
-    pose_and_conditions = lambda z: _tip_pose_and_conditions(*build(z[:m]), integrator, z[m:])  # noqa: E731
-    dp, dR, dc = jax.jacfwd(pose_and_conditions)(z)
+    directions = jnp.eye(z.shape[0], dtype=z.dtype)
+    setup = lambda z: _problem(*build(z[:m]))  # noqa: E731
+    problem, d_problem = jax.vmap(lambda e: jax.jvp(setup, (z,), (e,)), out_axes=(None, 0))(
+        directions
+    )
+
+    def pushed(problem, d_problem, z):
+        def along(dp, e):
+            run = lambda pr, z: _tip_pose_and_conditions(pr, integrator, z[m:])  # noqa: E731
+            return jax.jvp(run, (problem, z), (dp, e))[1]
+
+        return jax.vmap(along, out_axes=-1)(d_problem, directions)
+
+    dp, dR, dc = one_kernel(pushed, problem, d_problem, z)
     dx = -jnp.linalg.solve(dc[:, m:], dc[:, :m])
     return dp[:, :m] + dp[:, m:] @ dx, dR[..., :m] + dR[..., m:] @ dx
 

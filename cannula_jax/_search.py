@@ -44,6 +44,7 @@ throughput, the same answers to the last bit).
 import jax
 import jax.numpy as jnp
 
+from ._compile import one_kernel
 from ._guess import STRONG_COUPLING, coarse_integrator, coupling_angle
 from ._shooting import newton_step
 
@@ -292,9 +293,18 @@ def lanes(
         )
         if keep_jacobian:
             kept["jacobian"] = best_jacobian
-        record = {
-            name: record[name].at[index].set(value, mode="drop") for name, value in kept.items()
-        }
+        if N == 1 and lanes == 1:
+            # One configuration on one lane (`solve`): a select, not a scatter, which the
+            # one kernel of this loop could not hold (see below).
+            hit = index == 0
+            record = {
+                name: jnp.where(hit.reshape((1,) * value.ndim), value, record[name])
+                for name, value in kept.items()
+            }
+        else:
+            record = {
+                name: record[name].at[index].set(value, mode="drop") for name, value in kept.items()
+            }
         # Free lanes take the next configurations; the others go on or take their next start
         # (past the last real primary start, the next one is the first fallback).
         free = done | ~busy
@@ -350,7 +360,12 @@ def lanes(
         lane, record, next_slot = jax.lax.while_loop(wide, body, carry)
         keep = jnp.argsort(lane["e"] >= N, stable=True)[:narrow]  # busy lanes first
         carry = (jax.tree.map(lambda v: v[keep], lane), record, next_slot)
-    _, record, _ = jax.lax.while_loop(cond, body, carry)
+    if N == 1 and lanes == 1:
+        # `solve`'s search: the whole loop of Newton steps as one kernel (see
+        # `_compile.one_kernel`), where the steps' bookkeeping was about 80 kernels each.
+        _, record, _ = one_kernel(lambda c: jax.lax.while_loop(cond, body, c), carry)
+    else:
+        _, record, _ = jax.lax.while_loop(cond, body, carry)
     extra = dict(jacobian=record["jacobian"]) if keep_jacobian else {}
     return dict(
         **extra,

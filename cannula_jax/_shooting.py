@@ -174,7 +174,8 @@ def conditions(field: Field, y: State):
         moment = y.moment
         if y.tip_moment is not None:
             b = y.tip_moment  # F(l_1)^T l
-            out = out.at[0].add(-b[2] / field.GJ[0])
+            # Joined, not a scatter (see `torque_free_directions`).
+            out = jnp.concatenate([out[:1] - b[2] / field.GJ[0], out[1:]])
             moment = moment - b[:2]
         out = jnp.concatenate([out, moment / scale])
     return out
@@ -455,7 +456,9 @@ def torque_free_directions(field: Field):
     [`completed_jacobian`][])."""
     GJ = field.GJ
     n = GJ.shape[0]
-    return jnp.eye(n, dtype=GJ.dtype)[:-1].at[:, -1].set(-GJ[:-1] / GJ[-1])
+    # Joined, not a scatter into the identity: a scatter cannot be part of one kernel
+    # (`_compile.one_kernel`), and the Newton steps of `solve` are one.
+    return jnp.concatenate([jnp.eye(n - 1, n - 1, dtype=GJ.dtype), (-GJ[:-1] / GJ[-1])[:, None]], 1)
 
 
 def completed_jacobian(field: Field, reduced):
@@ -508,13 +511,17 @@ def boundary_form(field: Field, y: State, T: State, jacobian):
         if T.turn is not None:
             theta = T.turn  # (k, 3)
         else:
-            body = jnp.einsum("ab,jac->jbc", y.frame, T.frame)  # hat(theta), (k, 3, 3)
+            # hat(theta) = F^T dF, (k, 3, 3), by sums of products, not a matrix product:
+            # see below.
+            body = jnp.sum(y.frame[None, :, :, None] * T.frame[:, :, None, :], axis=1)
             theta = jnp.stack([body[:, 2, 1], body[:, 0, 2], body[:, 1, 0]], axis=1)
         rows = [(twist + theta[:, 2][:, None]).T, theta[:, :2].T]
         weights.append(jnp.broadcast_to(bending_scale(field), (2,)))
     G = jnp.concatenate(rows)
     W = jnp.concatenate(weights)
-    H = G.T @ (W[:, None] * jacobian)
+    # G^T W J as a sum of products: a matrix product could not be part of the one kernel
+    # of `solve`'s Newton steps (`_compile.one_kernel`), where four tubes compute this.
+    H = jnp.sum(G[:, :, None] * (W[:, None] * jacobian)[:, None, :], axis=0)
     return 0.5 * (H + H.T)
 
 
