@@ -71,7 +71,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._compile import computed_once
+from ._compile import computed_once, one_kernel
 from ._custom_types import Array, Float
 from ._integrator import FixedSteps, integrate, piecewise_angle
 from ._loads import combined_force
@@ -272,13 +272,15 @@ def smallest(values, count: int):
 
     # A loop, not `count` unrolled passes: XLA:CPU compiles a small loop as one kernel
     # where `enable_loop_kernels` lets it, and runs each unrolled pass as kernels of its own.
+    # Selects, not scatters, so that the loop can be one kernel (`_compile.one_kernel`).
     def take(k, carry):
         key, picked = carry
         index = jnp.argmin(key).astype(jnp.int32)
-        return key.at[index].set(jnp.inf), picked.at[k].set(index)
+        taken = jnp.arange(key.shape[0]) == index
+        return jnp.where(taken, jnp.inf, key), jnp.where(jnp.arange(count) == k, index, picked)
 
     picked = jnp.zeros(count, jnp.int32)
-    return jax.lax.fori_loop(0, count, take, (key, picked))[1]
+    return one_kernel(lambda c: jax.lax.fori_loop(0, count, take, c), (key, picked))[1]
 
 
 def stable_order(values):
@@ -389,7 +391,8 @@ def lumped_newton(P, Q, phi0, spring, lipschitz, d, iterations: int = 12):
         step = [jnp.where(ok, st, gi / lipschitz) for st, gi in zip(step, g)]
         return d - jnp.clip(jnp.stack(step), -0.5, 0.5), None
 
-    return jax.lax.scan(newton, d, None, length=iterations)[0]
+    # One kernel where unbatched (`solve`'s start table; see `_compile.one_kernel`).
+    return one_kernel(lambda d: jax.lax.scan(newton, d, None, length=iterations)[0], d)
 
 
 def lumped_grid(field, rotation, P, Q):

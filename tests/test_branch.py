@@ -196,6 +196,83 @@ def test_computed_once_is_the_function_under_jit_vmap_and_jvp():
         assert_close("tree leaf", got, want, atol=0.0)
 
 
+def test_one_kernel_is_the_function_tagged_only_where_unbatched():
+    from cannula_jax._compile import _one_kernel_possible, one_kernel
+
+    # A loop with a closed-over array and an integer count, doubling n times: x 2^n.
+    x, scale = jnp.linspace(0.1, 2.0, 7), jnp.arange(7.0)
+
+    def doubled(v, n):
+        return jax.lax.fori_loop(0, n, lambda i, u: (2.0 + 0.0 * jnp.sum(scale)) * u, v), n + 1
+
+    f = lambda v, n: one_kernel(doubled, v, n)  # noqa: E731
+    (got, count) = jax.jit(f)(x, jnp.int32(5))
+    assert_close("jit", got, 32.0 * np.asarray(x), atol=0.0)
+    assert int(count) == 6 and count.dtype == jnp.int32  # integers round-trip exactly
+    lanes = jax.vmap(f)(x[:, None], jnp.arange(7, dtype=jnp.int32))[0][:, 0]
+    assert_close("vmap", lanes, np.asarray(x) * 2.0 ** np.arange(7), atol=0.0)
+    # Tagged as one kernel (a call XLA must not inline) where it can be, never under vmap,
+    # and not where the computation holds what the kernel emitter cannot (a sort).
+    tag = 'inlineable="false"'
+    one = jax.jit(f).lower(x, jnp.int32(5)).compile().as_text()
+    assert (tag in one) == _one_kernel_possible()
+    batched = jax.jit(jax.vmap(f)).lower(x[:, None], jnp.arange(7, dtype=jnp.int32))
+    assert tag not in batched.compile().as_text()
+    sort = jax.jit(lambda v: one_kernel(jnp.sort, v)).lower(x).compile().as_text()
+    assert tag not in sort
+
+
+ONE_KERNEL_SCRIPT = """
+import json, os, sys
+import jax
+import jax.numpy as jnp
+jax.config.update("jax_enable_x64", True)
+import cannula_jax as cj
+robot = cj.examples.three_tube_test_robot()
+a, b = jnp.array([0.3, -1.0, 2.0]), jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION)
+sol = cj.solve(robot, a, b)
+text = jax.jit(lambda a: cj.solve(robot, a, b, throw=False).tip_position).lower(a).as_text()
+print(json.dumps(dict(tip=sol.tip_position.tolist(), margin=float(sol.stability_margin),
+    error=float(sol.error_estimate), steps=int(sol.num_steps),
+    jacobian=cj.tip_jacobian(robot, a, b).tolist(), tagged="xla_cpu_small_call" in text)))
+"""
+
+
+def test_one_kernel_programs_give_the_equilibrium_of_the_kernel_per_fusion_ones(test_robot):
+    # The same solve, tip Jacobian and error estimate in a process with the one kernels
+    # turned off (CANNULA_ONE_KERNEL=0): the same numbers to round-off.
+    import json
+    import os
+    import pathlib
+    import subprocess
+    import sys
+
+    from cannula_jax._compile import _one_kernel_possible
+
+    env = dict(os.environ, CANNULA_ONE_KERNEL="0")
+    done = subprocess.run(
+        [sys.executable, "-c", ONE_KERNEL_SCRIPT],
+        check=True,
+        cwd=pathlib.Path(__file__).parent.parent,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+    )
+    child = json.loads(done.stdout.strip().splitlines()[-1])
+    assert child["tagged"] is False
+    a, b = jnp.array([0.3, -1.0, 2.0]), jnp.asarray(cj.examples.TEST_ROBOT_TRANSLATION)
+    sol = cj.solve(test_robot, a, b)
+    text = jax.jit(lambda a: cj.solve(test_robot, a, b, throw=False).tip_position).lower(a)
+    assert ("xla_cpu_small_call" in text.as_text()) == _one_kernel_possible()
+    assert_close("tip", np.asarray(child["tip"]), sol.tip_position, atol=1e-15)
+    assert_close("margin", child["margin"], sol.stability_margin, atol=0.0, rtol=1e-10)
+    assert_close("error estimate", child["error"], sol.error_estimate, atol=0.0, rtol=1e-8)
+    assert child["steps"] == int(sol.num_steps)
+    jacobian = cj.tip_jacobian(test_robot, a, b)
+    assert_close("jacobian", np.asarray(child["jacobian"]), jacobian, atol=1e-12)
+
+
 def test_grid_energies_from_tables_equal_the_energy_point_by_point():
     # E_b on the start search's grid comes from n cosines and a product with constant
     # tables (angle addition); the definition, the pairwise sum of
