@@ -18,6 +18,14 @@ the same tips. [`solve_batch`][]'s lanes are long vectorised loops, where level 
 start table 3--5 % and the closing pass 10--14 % slower (one device, 4 096 actuations): it keeps
 the default level (`jit(..., throughput=True)`).
 
+**One kernel per loop, per program.** XLA:CPU runs a loop body kernel by kernel, and a
+single solve's loops are over per-tube scalars: its 4 000 kernels of about 0.1 us each were
+most of its time. [`one_kernel`][] compiles a computation as one kernel, with XLA:CPU's own
+marks for that on a call of its own (what [`enable_loop_kernels`][] gets process-wide from a
+flag, per computation and unbatched only). The library applies it to `solve`'s search, to
+every undifferentiated sweep over the sections and to the tip Jacobian's pass (measured in
+the README, *Loops as one kernel, per program*).
+
 Every compiled entry point of the library goes through [`jit`][] below. A caller who wraps
 library functions in a `jax.jit` of their own compiles that program with their own options:
 pass `compiler_options=cj.compiler_options()` to get the same ones.
@@ -457,7 +465,7 @@ def _one_kernel_possible() -> bool:
 _NOT_IN_ONE_KERNEL = frozenset(
     "lu lu_pivots_to_permutation cholesky cholesky_update eig eigh eigh_jacobi qr geqrf "
     "geqp3 householder_product orgqr svd schur hessenberg tridiagonal tridiagonal_solve "
-    "triangular_solve top_k dot_general".split()
+    "triangular_solve top_k dot_general conv_general_dilated fft searchsorted".split()
 )
 _NOT_IN_ONE_KERNEL_PARTS = ("callback", "ffi", "custom_call", "sort", "scatter")
 #: How many `one_kernel` traces are open: one inside another is traced as it is (its
