@@ -439,13 +439,13 @@ def computed_once(fn, *args):
 #: others it leaves the computation as it is.
 _ONE_KERNEL_JAXLIBS = ("0.10.",)
 #: The environment variable that turns [`one_kernel`][] off (`0`).
-ONE_KERNEL_VARIABLE = "CANNULA_ONE_KERNEL"
+ONE_KERNEL_VARIABLE = "CANNULA_JAX_ONE_KERNEL"
 
 
 @functools.cache
 def _one_kernel_possible() -> bool:
     """Whether [`one_kernel`][] tags its calls: the CPU backend of a jaxlib of
-    `_ONE_KERNEL_JAXLIBS`, unless `CANNULA_ONE_KERNEL=0` (decided once per process)."""
+    `_ONE_KERNEL_JAXLIBS`, unless `CANNULA_JAX_ONE_KERNEL=0` (decided once per process)."""
     import os
 
     import jax
@@ -522,7 +522,7 @@ def one_kernel(fn, *args):
     batched reductions are fusions this emitter lacks. Not for reverse-mode autodiff (as
     [`computed_once`][]): the library calls it in passes that are not differentiated. Only on
     the CPU backend of the jaxlibs in `_ONE_KERNEL_JAXLIBS` (others have their own loop
-    emitters or none), and not where the environment variable `CANNULA_ONE_KERNEL` is `0`;
+    emitters or none), and not where the environment variable `CANNULA_JAX_ONE_KERNEL` is `0`;
     elsewhere it is `fn(*args)`.
     """
     if _OPEN[0] or not _one_kernel_possible():

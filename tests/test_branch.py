@@ -240,7 +240,7 @@ print(json.dumps(dict(tip=sol.tip_position.tolist(), margin=float(sol.stability_
 
 def test_one_kernel_programs_give_the_equilibrium_of_the_kernel_per_fusion_ones(test_robot):
     # The same solve, tip Jacobian and error estimate in a process with the one kernels
-    # turned off (CANNULA_ONE_KERNEL=0): the same numbers to round-off.
+    # turned off (CANNULA_JAX_ONE_KERNEL=0): the same numbers to round-off.
     import json
     import os
     import pathlib
@@ -249,7 +249,7 @@ def test_one_kernel_programs_give_the_equilibrium_of_the_kernel_per_fusion_ones(
 
     from cannula_jax._compile import _one_kernel_possible
 
-    env = dict(os.environ, CANNULA_ONE_KERNEL="0")
+    env = dict(os.environ, CANNULA_JAX_ONE_KERNEL="0")
     done = subprocess.run(
         [sys.executable, "-c", ONE_KERNEL_SCRIPT],
         check=True,
