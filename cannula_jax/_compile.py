@@ -519,8 +519,8 @@ def one_kernel(fn, *args):
     **Where.** Only unbatched: under `vmap` (`jax.custom_batching.custom_vmap`) `fn` is
     vmapped as it is, since over many lanes the kernel-per-fusion program is faster (one
     kernel ran [`solve_batch`][]'s paper-robot batch at 30 383 /s instead of 46 165 /s) and
-    batched reductions are fusions this emitter lacks. Not for reverse-mode autodiff (as
-    [`computed_once`][]): the library calls it in passes that are not differentiated. Only on
+    batched reductions are fusions this emitter lacks. Its derivatives (forward and reverse
+    mode) are those of `fn` as it is, kernel per fusion. Only on
     the CPU backend of the jaxlibs in `_ONE_KERNEL_JAXLIBS` (others have their own loop
     emitters or none), and not where the environment variable `CANNULA_JAX_ONE_KERNEL` is `0`;
     elsewhere it is `fn(*args)`.
@@ -581,4 +581,7 @@ def one_kernel(fn, *args):
         out = jax.vmap(evaluate, in_axes=axes)(*ops)
         return out, tuple(True for _ in out)
 
-    return jax.tree.unflatten(out_tree, list(once(*operands)))
+    # Derivatives are those of `fn` as it is (`custom_vmap` has no reverse mode).
+    kernel = jax.custom_jvp(once)
+    kernel.defjvp(lambda primals, tangents: jax.jvp(evaluate, primals, tangents))
+    return jax.tree.unflatten(out_tree, list(kernel(*operands)))
