@@ -212,7 +212,8 @@ def test_one_kernel_is_the_function_tagged_only_where_unbatched():
     lanes = jax.vmap(f)(x[:, None], jnp.arange(7, dtype=jnp.int32))[0][:, 0]
     assert_close("vmap", lanes, np.asarray(x) * 2.0 ** np.arange(7), atol=0.0)
     # Both modes of autodiff go through (those of the function as it is): d(sum 32 sin x)/dx.
-    wavy = lambda v: jnp.sum(f(jnp.sin(v), jnp.int32(5))[0])  # noqa: E731
+    five = lambda u: jax.lax.fori_loop(0, 5, lambda i, w: 2.0 * w, u)  # noqa: E731
+    wavy = lambda v: jnp.sum(one_kernel(five, jnp.sin(v)))  # noqa: E731
     assert_close("grad", jax.grad(wavy)(x), 32.0 * np.cos(np.asarray(x)), atol=1e-13)
     _, tangent = jax.jvp(wavy, (x,), (jnp.ones_like(x),))
     assert_close("jvp", tangent, 32.0 * np.sum(np.cos(np.asarray(x))), atol=1e-12)
