@@ -510,7 +510,8 @@ def one_kernel(fn, *args):
 
     **One operand, one result.** The call takes every input (`args` and `fn`'s closure)
     packed into one vector of the default float dtype and returns its outputs packed the
-    same way (integers and booleans round-trip exactly). XLA:CPU's emitter of such calls
+    same way (integers as the bits of an integer of that width, so every value round-trips
+    exactly). XLA:CPU's emitter of such calls
     (jaxlib 0.10) aborts the process (`Check failed: ... All or none of the slices should
     have an explicit index`) on a call whose operands include one buffer twice, or
     overlapping parts of one, as a nested `jit` of the loop's many inputs did; one packed
@@ -552,15 +553,27 @@ def one_kernel(fn, *args):
     kinds = [(v.shape, v.dtype) for v in operands]
     results = [(v.shape, v.dtype) for v in out_leaves]
 
+    # Integers travel as the bits of an integer of the float's width, so that every value
+    # round-trips exactly (a float32 holds integers only up to 2^24); booleans as 0 and 1.
+    same_width = jnp.dtype(f"int{8 * jnp.dtype(dtype).itemsize}")
+
     def pack(values):
-        parts = [jnp.ravel(v).astype(dtype) for v in values]
+        parts = []
+        for v in values:
+            v = jnp.ravel(v)
+            if jnp.issubdtype(v.dtype, jnp.integer):
+                v = jax.lax.bitcast_convert_type(v.astype(same_width), dtype)
+            parts.append(v.astype(dtype))
         return jnp.concatenate(parts) if parts else jnp.zeros((0,), dtype)
 
     def unpack(flat, kinds):
         parts, at = [], 0
         for shape, kind in kinds:
             size = int(np.prod(shape, dtype=int))
-            parts.append(flat[at : at + size].reshape(shape).astype(kind))
+            v = flat[at : at + size].reshape(shape)
+            if jnp.issubdtype(kind, jnp.integer):
+                v = jax.lax.bitcast_convert_type(v, same_width)
+            parts.append(v.astype(kind))
             at += size
         return parts
 

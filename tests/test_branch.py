@@ -209,6 +209,8 @@ def test_one_kernel_is_the_function_tagged_only_where_unbatched():
     (got, count) = jax.jit(f)(x, jnp.int32(5))
     assert_close("jit", got, 32.0 * np.asarray(x), atol=0.0)
     assert int(count) == 6 and count.dtype == jnp.int32  # integers round-trip exactly
+    big = jnp.int32(2**31 - 2)  # beyond a float32's integers, and a float64's rounding
+    assert int(jax.jit(lambda k: one_kernel(lambda j: j + 1, k))(big)) == 2**31 - 1
     lanes = jax.vmap(f)(x[:, None], jnp.arange(7, dtype=jnp.int32))[0][:, 0]
     assert_close("vmap", lanes, np.asarray(x) * 2.0 ** np.arange(7), atol=0.0)
     # Both modes of autodiff go through (those of the function as it is): d(sum 32 sin x)/dx.
