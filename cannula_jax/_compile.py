@@ -362,6 +362,24 @@ def _same(a, b) -> bool:
         return False
 
 
+def _as_operands(fn, *args):
+    """`fn(*args)` as a function of explicit operands, its closure included (batched values
+    in it too, for `custom_vmap`): `(closed, operands, evaluate, out_leaves, out_tree)`,
+    with `evaluate(*operands)` the flat outputs of `fn(*args)`."""
+    import jax
+    from jax.extend.core import ClosedJaxpr, jaxpr_as_fun
+
+    closed, shapes = jax.make_jaxpr(fn, return_shape=True)(*args)
+    leaves = jax.tree.leaves(args)
+    out_leaves, out_tree = jax.tree.flatten(shapes)
+    count = len(leaves)
+
+    def evaluate(*ops):
+        return tuple(jaxpr_as_fun(ClosedJaxpr(closed.jaxpr, list(ops[count:])))(*ops[:count]))
+
+    return closed, [*leaves, *closed.consts], evaluate, out_leaves, out_tree
+
+
 def computed_once(fn, *args):
     r"""`fn(*args)` (a pytree of arrays), computed where XLA:CPU stores each output once.
 
@@ -390,16 +408,8 @@ def computed_once(fn, *args):
     """
     import jax
     import jax.numpy as jnp
-    from jax.extend.core import ClosedJaxpr, jaxpr_as_fun
 
-    closed, shapes = jax.make_jaxpr(fn, return_shape=True)(*args)
-    leaves = jax.tree.leaves(args)
-    out_leaves, out_tree = jax.tree.flatten(shapes)
-    operands = [*leaves, *closed.consts]
-    count = len(leaves)
-
-    def evaluate(*ops):
-        return tuple(jaxpr_as_fun(ClosedJaxpr(closed.jaxpr, list(ops[count:])))(*ops[:count]))
+    closed, operands, evaluate, out_leaves, out_tree = _as_operands(fn, *args)
 
     sized = [i for i, v in enumerate(operands) if jnp.size(v) > 0]
     if not sized:
@@ -532,22 +542,16 @@ def one_kernel(fn, *args):
     import jax.numpy as jnp
     import numpy as np
     from jax.experimental.xla_metadata import set_xla_metadata
-    from jax.extend.core import ClosedJaxpr, jaxpr_as_fun
 
     _OPEN[0] += 1
     try:
-        closed, shapes = jax.make_jaxpr(fn, return_shape=True)(*args)
+        closed, operands, evaluate, out_leaves, out_tree = _as_operands(fn, *args)
     finally:
         _OPEN[0] -= 1
     if not _emittable(closed.jaxpr):
+        # Traced again, so that a `one_kernel` inside `fn` makes its own kernel.
         return fn(*args)
-    leaves = jax.tree.leaves(args)
-    out_leaves, out_tree = jax.tree.flatten(shapes)
-    operands = [jnp.asarray(v) for v in (*leaves, *closed.consts)]
-    count = len(leaves)
-
-    def evaluate(*ops):
-        return tuple(jaxpr_as_fun(ClosedJaxpr(closed.jaxpr, list(ops[count:])))(*ops[:count]))
+    operands = [jnp.asarray(v) for v in operands]
 
     dtype = jnp.result_type(float)
     kinds = [(v.shape, v.dtype) for v in operands]
